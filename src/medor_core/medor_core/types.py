@@ -1,0 +1,304 @@
+"""Typed data that crosses node and module boundaries, independent of ROS.
+
+Every class validates and normalises its arrays on construction (dtype, shape, finiteness), so a
+value that exists is well-formed; a malformed one raises :class:`InvalidDataError` naming the field.
+Codecs to and from ROS messages live in :mod:`medor_core.codecs`.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: Garment categories, as in the paper (CLOTH3D subsets); ``ClothMesh.category`` is one of them or "".
+CATEGORIES = ("Trousers", "Shirt", "Dress", "Skirt", "Jumpsuit")
+#: Tasks of the paper.
+TASKS = ("flattening", "canonicalization")
+#: Initial-state modes of an episode reset (see ``medor_msgs/srv/ResetEpisode``).
+INITIAL_STATE_MODES = ("random", "drop", "flat", "test_set")
+#: Where a mesh came from (``medor_msgs/msg/ClothMesh`` SOURCE_* constants), or "".
+MESH_SOURCES = ("sim_ground_truth", "perception", "perception_raw")
+
+WORLD_FRAME = "world"
+CAMERA_OPTICAL_FRAME = "camera_depth_optical_frame"
+
+
+class InvalidDataError(ValueError):
+    """A value does not have the documented shape, dtype, range or finiteness."""
+
+
+def _array(name: str, value, dtype, shape: tuple, *, finite: bool = True) -> np.ndarray:
+    """Return ``value`` as a C-contiguous array of ``dtype``; ``None`` in ``shape`` matches any size."""
+    try:
+        array = np.ascontiguousarray(value, dtype=dtype)
+    except (TypeError, ValueError) as error:
+        raise InvalidDataError(f"{name}: cannot convert to {np.dtype(dtype).name}: {error}") from None
+    if array.ndim != len(shape) or any(want is not None and got != want for got, want in zip(array.shape, shape)):
+        pretty = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
+        raise InvalidDataError(f"{name}: expected shape {pretty}, got {array.shape}")
+    if finite and array.dtype.kind == "f" and not np.isfinite(array).all():
+        raise InvalidDataError(f"{name}: contains {int((~np.isfinite(array)).sum())} non-finite values")
+    return array
+
+
+def _choice(name: str, value: str, allowed: tuple[str, ...], *, empty_ok: bool = True) -> str:
+    if (value == "" and empty_ok) or value in allowed:
+        return value
+    raise InvalidDataError(f"{name}: {value!r} is not one of {allowed}" + (" or ''" if empty_ok else ""))
+
+
+def _set(obj, name: str, value) -> None:
+    object.__setattr__(obj, name, value)
+
+
+@dataclass(frozen=True, eq=False)
+class ClothMesh:
+    """A garment triangle mesh.
+
+    positions: (N, 3) float32, metres, in ``frame_id`` (normally world: table z = 0, z up).
+    faces: (F, 3) int64 vertex indices into positions.
+    canonical_coords: (N, 3) float32 in the category's canonical box [0, 1]^3, or None.
+    rest_positions: (N, 3) float32, metres, the rest (canonical, as-worn) pose, or None.
+    visibility: (N,) bool, True where the camera sees the vertex, or None when unknown.
+    """
+
+    positions: np.ndarray
+    faces: np.ndarray
+    canonical_coords: np.ndarray | None = None
+    rest_positions: np.ndarray | None = None
+    visibility: np.ndarray | None = None
+    category: str = ""
+    source: str = ""
+    frame_id: str = WORLD_FRAME
+    stamp_ns: int = 0
+
+    def __post_init__(self) -> None:
+        positions = _array("positions", self.positions, np.float32, (None, 3))
+        n = positions.shape[0]
+        faces = _array("faces", self.faces, np.int64, (None, 3))
+        if faces.size and (faces.min() < 0 or faces.max() >= n):
+            raise InvalidDataError(f"faces: indices must lie in [0, {n}), got [{faces.min()}, {faces.max()}]")
+        _set(self, "positions", positions)
+        _set(self, "faces", faces)
+        for name in ("canonical_coords", "rest_positions"):
+            value = getattr(self, name)
+            if value is not None:
+                _set(self, name, _array(name, value, np.float32, (n, 3)))
+        if self.visibility is not None:
+            visibility = np.asarray(self.visibility)
+            if visibility.dtype != np.bool_ and not np.isin(visibility, (0, 1)).all():
+                raise InvalidDataError("visibility: values must be 0 or 1")
+            _set(self, "visibility", _array("visibility", visibility, np.bool_, (n,)))
+        _choice("category", self.category, CATEGORIES)
+        _choice("source", self.source, MESH_SOURCES)
+
+    @property
+    def num_vertices(self) -> int:
+        return int(self.positions.shape[0])
+
+    @property
+    def num_faces(self) -> int:
+        return int(self.faces.shape[0])
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """Pinhole intrinsics of an undistorted (rectified) image; pixel centres at integer (u, v)."""
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    def __post_init__(self) -> None:
+        if self.width <= 0 or self.height <= 0:
+            raise InvalidDataError(f"image size must be positive, got {self.width} x {self.height}")
+        for name in ("fx", "fy", "cx", "cy"):
+            if not math.isfinite(getattr(self, name)):
+                raise InvalidDataError(f"{name}: must be finite, got {getattr(self, name)}")
+        if self.fx <= 0 or self.fy <= 0:
+            raise InvalidDataError(f"focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
+
+    @classmethod
+    def from_fov(cls, width: int, height: int, fov_deg: float) -> "CameraIntrinsics":
+        """Square pixels, principal point at the image centre, ``fov_deg`` across the image width."""
+        if not 0.0 < fov_deg < 180.0:
+            raise InvalidDataError(f"fov_deg must lie in (0, 180), got {fov_deg}")
+        focal = (width / 2.0) / math.tan(math.radians(fov_deg) / 2.0)
+        return cls(width, height, focal, focal, (width - 1) / 2.0, (height - 1) / 2.0)
+
+    def matrix(self) -> np.ndarray:
+        """(3, 3) float64 camera matrix K."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True, eq=False)
+class DepthFrame:
+    """One depth image. depth: (H, W) float32, metres along the optical axis, NaN = no return."""
+
+    depth: np.ndarray
+    intrinsics: CameraIntrinsics
+    frame_id: str = CAMERA_OPTICAL_FRAME
+    stamp_ns: int = 0
+
+    def __post_init__(self) -> None:
+        shape = (self.intrinsics.height, self.intrinsics.width)
+        depth = _array("depth", self.depth, np.float32, shape, finite=False)
+        if np.isinf(depth).any():
+            raise InvalidDataError("depth: infinite values; use NaN for pixels without a return")
+        if (depth[np.isfinite(depth)] <= 0).any():
+            raise InvalidDataError("depth: values must be positive (NaN = no return)")
+        _set(self, "depth", depth)
+
+
+@dataclass(frozen=True)
+class PickPlaceAction:
+    """A pick-and-place goal. pick, place: (3,) float32, metres, world frame."""
+
+    pick: np.ndarray
+    place: np.ndarray
+    goal_id: str = ""
+    lift_height: float = 0.0
+    num_move_steps: int = 0
+    num_settle_steps: int = 0
+    pick_vertex: int = -1
+    predicted_reward: float = float("nan")
+    method: str = ""
+    frame_id: str = WORLD_FRAME
+    stamp_ns: int = 0
+
+    def __post_init__(self) -> None:
+        _set(self, "pick", _array("pick", self.pick, np.float32, (3,)))
+        _set(self, "place", _array("place", self.place, np.float32, (3,)))
+        if not (math.isfinite(self.lift_height) and self.lift_height >= 0.0):
+            raise InvalidDataError(f"lift_height: must be finite and >= 0, got {self.lift_height}")
+        if self.num_move_steps < 0 or self.num_settle_steps < 0:
+            raise InvalidDataError("num_move_steps and num_settle_steps must be >= 0")
+        if self.pick_vertex < -1:
+            raise InvalidDataError(f"pick_vertex: must be >= -1, got {self.pick_vertex}")
+        if math.isinf(self.predicted_reward):
+            raise InvalidDataError("predicted_reward: must be finite or NaN (none)")
+
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, PickPlaceAction):
+            return NotImplemented
+        scalars = ("goal_id", "lift_height", "num_move_steps", "num_settle_steps", "pick_vertex", "method",
+                   "frame_id", "stamp_ns")
+        same_reward = (self.predicted_reward == other.predicted_reward
+                       or (math.isnan(self.predicted_reward) and math.isnan(other.predicted_reward)))
+        return (np.array_equal(self.pick, other.pick) and np.array_equal(self.place, other.place) and same_reward
+                and all(getattr(self, s) == getattr(other, s) for s in scalars))
+
+
+class ExecutionState(enum.IntEnum):
+    """Values of ``medor_msgs/msg/ExecutionStatus.state``."""
+
+    ACCEPTED = 0
+    REJECTED = 1
+    EXECUTING = 2
+    SUCCEEDED = 3
+    FAILED = 4
+
+
+@dataclass(frozen=True)
+class ExecutionStatus:
+    """What the executor says about one goal."""
+
+    goal_id: str
+    state: ExecutionState
+    reason: str = ""
+    stamp_ns: int = 0
+
+    def __post_init__(self) -> None:
+        try:
+            _set(self, "state", ExecutionState(self.state))
+        except ValueError:
+            raise InvalidDataError(f"state: {self.state!r} is not an ExecutionState") from None
+
+    @property
+    def is_final(self) -> bool:
+        return self.state in (ExecutionState.REJECTED, ExecutionState.SUCCEEDED, ExecutionState.FAILED)
+
+
+@dataclass(frozen=True, eq=False)
+class RolloutRequest:
+    """K candidate pick-and-places to roll forward from ``mesh``.
+
+    picks, places: (K, 3) float32, metres, mesh frame; K >= 1.
+    pick_vertices: (K,) int64 indices into the mesh, or None (nearest vertex to each pick).
+    num_pull_steps, num_settle_steps: model steps, 0 = the model's default (10 and 6).
+    """
+
+    mesh: ClothMesh
+    picks: np.ndarray
+    places: np.ndarray
+    pick_vertices: np.ndarray | None = None
+    num_pull_steps: int = 0
+    num_settle_steps: int = 0
+    lift_height: float = 0.0
+
+    def __post_init__(self) -> None:
+        picks = _array("picks", self.picks, np.float32, (None, 3))
+        k = picks.shape[0]
+        if k == 0:
+            raise InvalidDataError("picks: at least one action is needed (K = 0)")
+        _set(self, "picks", picks)
+        _set(self, "places", _array("places", self.places, np.float32, (k, 3)))
+        if self.pick_vertices is not None:
+            vertices = _array("pick_vertices", self.pick_vertices, np.int64, (k,))
+            if vertices.min() < 0 or vertices.max() >= self.mesh.num_vertices:
+                raise InvalidDataError(f"pick_vertices: indices must lie in [0, {self.mesh.num_vertices})")
+            _set(self, "pick_vertices", vertices)
+        if self.num_pull_steps < 0 or self.num_settle_steps < 0:
+            raise InvalidDataError("num_pull_steps and num_settle_steps must be >= 0")
+        if not (math.isfinite(self.lift_height) and self.lift_height >= 0.0):
+            raise InvalidDataError(f"lift_height: must be finite and >= 0, got {self.lift_height}")
+
+    @property
+    def num_actions(self) -> int:
+        return int(self.picks.shape[0])
+
+
+@dataclass(frozen=True, eq=False)
+class RolloutResult:
+    """final_positions: (K, N, 3) float32, metres, the predicted vertices after each action."""
+
+    final_positions: np.ndarray
+    compute_time_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        _set(self, "final_positions", _array("final_positions", self.final_positions, np.float32, (None, None, 3)))
+
+
+@dataclass(frozen=True)
+class EpisodeRequest:
+    """A simulator reset (``medor_msgs/srv/ResetEpisode`` request)."""
+
+    category: str = ""
+    seed: int = 0
+    task: str = "flattening"
+    initial_state_mode: str = "random"
+    test_state_index: int = 0
+
+    def __post_init__(self) -> None:
+        _choice("category", self.category, CATEGORIES)
+        _choice("task", self.task, TASKS, empty_ok=False)
+        _choice("initial_state_mode", self.initial_state_mode, INITIAL_STATE_MODES, empty_ok=False)
+        if not 0 <= self.seed < 2**32:
+            raise InvalidDataError(f"seed: must lie in [0, 2**32), got {self.seed}")
+        if not 0 <= self.test_state_index < 2**32:
+            raise InvalidDataError(f"test_state_index: must lie in [0, 2**32), got {self.test_state_index}")
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """A simulator reset's answer; ``initial_mesh`` is None when ``success`` is False."""
+
+    success: bool
+    message: str = ""
+    initial_mesh: ClothMesh | None = field(default=None, compare=False)

@@ -1,0 +1,22 @@
+"""ament_python package medor_core: builds with colcon on a ROS 2 install and with pip -e in the venv."""
+
+from setuptools import find_packages, setup
+
+PACKAGE = "medor_core"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(exclude=["test"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
+        ("share/" + PACKAGE, ["package.xml"]),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    maintainer="MEDOR developers",
+    maintainer_email="medor-dev@example.com",
+    description="Shared pure-Python library of the MEDOR graph: typed data classes, numpy to message codecs, pinhole camera model, task metrics.",
+    license="Apache-2.0",
+    entry_points={"console_scripts": []},
+)

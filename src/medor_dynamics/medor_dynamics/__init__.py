@@ -1,0 +1,1 @@
+"""Mesh dynamics for cloth: graph building, GNN and XPBD models, batched rollouts, dynamics_node."""
