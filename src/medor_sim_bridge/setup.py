@@ -18,5 +18,7 @@ setup(
     maintainer_email="medor-dev@example.com",
     description="Simulated cloth world standing in for the camera and the gripper: procedural garments, cloth simulation, depth rendering, episodes, data collection, sim_node.",
     license="Apache-2.0",
-    entry_points={"console_scripts": []},
+    entry_points={"console_scripts": [
+        "medor-garments = medor_sim_bridge.garments_cli:main",
+    ]},
 )

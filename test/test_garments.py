@@ -1,0 +1,169 @@
+"""Procedural garments: sewn two-layer manifolds with the right openings, canonical coordinates, seeds."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+import numpy as np
+import pytest
+
+from medor_core.types import CATEGORIES, InvalidDataError
+from medor_sim_bridge.garments import SYMMETRY_ORDER, downsample, make_garment
+
+OPENINGS = {
+    "Trousers": {"waist", "left_leg", "right_leg"},
+    "Shirt": {"hem", "neck", "left_cuff", "right_cuff"},
+    "Dress": {"hem", "neck", "left_armhole", "right_armhole"},
+    "Skirt": {"waist", "hem"},
+    "Jumpsuit": {"neck", "left_armhole", "right_armhole", "left_leg", "right_leg"},
+}
+SEEDS = (0, 7)
+RESOLUTION = 0.02  # coarser than the default: fast tests
+
+
+def edge_face_counts(faces: np.ndarray) -> dict[tuple[int, int], int]:
+    counts: dict[tuple[int, int], int] = defaultdict(int)
+    for a, b, c in faces.tolist():
+        for u, v in ((a, b), (b, c), (c, a)):
+            counts[(min(u, v), max(u, v))] += 1
+    return counts
+
+
+def boundary_loops(faces: np.ndarray) -> list[set[int]]:
+    """Vertex sets of the connected components of the boundary edges (edges of one face)."""
+    boundary = [e for e, n in edge_face_counts(faces).items() if n == 1]
+    parent: dict[int, int] = {}
+
+    def find(x):
+        parent.setdefault(x, x)
+        while parent[x] != x:
+            x = parent[x]
+        return x
+
+    for u, v in boundary:
+        parent[find(u)] = find(v)
+    loops: dict[int, set[int]] = defaultdict(set)
+    for u, v in boundary:
+        loops[find(u)].update((u, v))
+    return list(loops.values())
+
+
+@pytest.fixture(scope="module", params=[(c, s) for c in CATEGORIES for s in SEEDS], ids=lambda p: f"{p[0]}-{p[1]}")
+def garment(request):
+    category, seed = request.param
+    return make_garment(category, seed, RESOLUTION)
+
+
+def test_every_edge_has_one_or_two_faces(garment):
+    assert set(edge_face_counts(garment.faces).values()) == {1, 2}
+
+
+def test_every_vertex_has_a_single_fan_of_faces(garment):
+    """Manifold with boundary: the faces around each vertex form one connected fan."""
+    around: dict[int, list[tuple[int, int]]] = defaultdict(list)
+    for a, b, c in garment.faces.tolist():
+        around[a].append((b, c))
+        around[b].append((c, a))
+        around[c].append((a, b))
+    assert len(around) == garment.num_vertices, "unreferenced vertices"
+    for vertex, rim in around.items():
+        parent = {}
+
+        def find(x):
+            parent.setdefault(x, x)
+            while parent[x] != x:
+                x = parent[x]
+            return x
+
+        for u, v in rim:
+            parent[find(u)] = find(v)
+        assert len({find(u) for edge in rim for u in edge}) == 1, f"vertex {vertex} joins two fans"
+
+
+def test_faces_are_consistently_oriented(garment):
+    directed = [(u, v) for a, b, c in garment.faces.tolist() for u, v in ((a, b), (b, c), (c, a))]
+    assert len(directed) == len(set(directed)), "an edge is used twice in the same direction"
+
+
+def test_no_degenerate_faces(garment):
+    p = garment.rest_positions.astype(np.float64)
+    f = garment.faces
+    areas = 0.5 * np.linalg.norm(np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]]), axis=1)
+    assert areas.min() > 0.02 * RESOLUTION**2
+    assert len({tuple(sorted(face)) for face in f.tolist()}) == len(f), "duplicated faces"
+
+
+def test_openings_are_the_garments_boundary_loops(garment):
+    assert {o.name for o in garment.openings} == OPENINGS[garment.category]
+    loops = boundary_loops(garment.faces)
+    assert len(loops) == len(OPENINGS[garment.category])
+    for opening in garment.openings:
+        assert any(set(opening.vertices.tolist()) <= loop for loop in loops), opening.name
+
+
+def test_euler_characteristic_is_that_of_a_sphere_with_one_hole_per_opening(garment):
+    edges = len(edge_face_counts(garment.faces))
+    assert garment.num_vertices - edges + len(garment.faces) == 2 - len(OPENINGS[garment.category])
+
+
+def test_layers_are_apart_except_at_the_seams(garment):
+    y = garment.rest_positions[:, 1]
+    assert (y[garment.layer == 1] > 0).all() and (y[garment.layer == -1] < 0).all()
+    assert (y[garment.layer == 0] == 0).all() and (garment.layer == 0).any()
+
+
+def test_canonical_coordinates_lie_in_the_box_and_follow_the_pose(garment):
+    c = garment.canonical_coords
+    assert c.min() >= 0.0 and c.max() <= 1.0
+    order = np.argsort(garment.rest_positions[:, 2])
+    assert np.all(np.diff(c[order, 2]) >= -1e-6), "canonical z must grow with height"
+
+
+def test_the_same_seed_gives_the_same_garment():
+    a, b = make_garment("Shirt", 3, RESOLUTION), make_garment("Shirt", 3, RESOLUTION)
+    np.testing.assert_array_equal(a.rest_positions, b.rest_positions)
+    np.testing.assert_array_equal(a.faces, b.faces)
+
+
+def test_other_seeds_give_other_proportions():
+    sizes = {tuple(make_garment("Dress", seed, RESOLUTION).extents().round(4)) for seed in range(5)}
+    assert len(sizes) == 5
+
+
+def test_sizes_follow_the_paper_within_its_spread():
+    extents = np.array([make_garment("Trousers", seed, RESOLUTION).extents() for seed in range(12)])
+    np.testing.assert_allclose(extents.mean(axis=0), [0.29, 0.12, 0.27], atol=0.04)
+
+
+def test_finer_resolution_gives_more_vertices():
+    assert make_garment("Skirt", 1, 0.015).num_vertices > 1.5 * make_garment("Skirt", 1, 0.025).num_vertices
+
+
+def test_bad_arguments_are_refused():
+    with pytest.raises(InvalidDataError, match="category"):
+        make_garment("Sock", 0)
+    with pytest.raises(InvalidDataError, match="resolution"):
+        make_garment("Skirt", 0, resolution=0.5)
+
+
+def test_symmetry_orders_are_the_papers():
+    assert SYMMETRY_ORDER == {"Trousers": 2, "Shirt": 1, "Dress": 2, "Skirt": 12, "Jumpsuit": 2}
+
+
+def test_planning_mesh_is_registered_to_the_sim_mesh():
+    garment = make_garment("Trousers", 2, 0.015)
+    planning = downsample(garment, 0.025)
+    assert 100 < planning.num_vertices < garment.num_vertices
+    assert planning.registration.min() >= 0 and planning.registration.max() < garment.num_vertices
+    np.testing.assert_array_equal(planning.rest_positions, garment.rest_positions[planning.registration])
+    assert planning.faces.max() < planning.num_vertices and len(planning.faces) > planning.num_vertices
+
+
+def test_cli_prints_the_table_and_writes_the_preview(tmp_path, capsys):
+    from medor_sim_bridge.garments_cli import main
+
+    png = tmp_path / "garments.png"
+    assert main(["--stats", "--instances", "2", "--resolution", "0.025", "--preview", str(png)]) == 0
+    out = capsys.readouterr().out
+    assert "| Avg. No. of vertices (downsampled) |" in out and all(c in out for c in CATEGORIES)
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
