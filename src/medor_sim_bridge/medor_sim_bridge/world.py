@@ -1,0 +1,435 @@
+"""Cloth world: one ``ClothWorld`` interface, two backends (MuJoCo flex, PyBullet mass-spring).
+
+A world holds one garment on a table (z = 0) and a spherical picker. Positions are always read in
+the garment's vertex order. The pick-and-place primitive (reference code) is shared by both
+backends: grab the vertex nearest the pick point (and those within the picker radius of it), move
+the picker along the straight line to the place point in ``move_steps`` control steps of
+``control_dt`` (paper: 50 x 0.01 s), release, settle ``settle_steps`` (30). Each control step runs
+as many physics steps of the backend's own timestep as fit. After every control step the state is
+checked for divergence; a diverged world raises :class:`SimulationDivergedError`.
+
+Backends (measured figures in the README and ``bench/bench_sim.py``):
+
+- ``mujoco`` (default): ``flexcomp type="mesh" dim="2"`` with edge equalities, self-collision
+  ``selfcollide="auto"``, a mocap picker attached through one inactive-by-default ``connect``
+  equality per vertex. Stable for folds and self-contact, deterministic.
+- ``pybullet``: deformable world, mass-spring cloth, a box table (soft bodies do not collide with
+  PyBullet's infinite plane), a picker sphere moved by a fixed constraint (``changeConstraint``)
+  with the grabbed nodes attached by ``createSoftBodyAnchor``. Self-collision is off by default:
+  on, it stretches the cloth beyond the quality bar.
+
+Physics parameters live in ``MujocoParams`` / ``PybulletParams``. The paper's Flex values (Table 5:
+dt 0.01 s, particle radius 0.005 m, friction 1.2, stiffness [1.2, 0.6, 1]) do not transfer
+one-to-one: Flex is position based; here stretch is an equality constraint (MuJoCo) or a spring
+(PyBullet), and each backend keeps its own stable timestep under the shared 0.01 s control step.
+"""
+
+from __future__ import annotations
+
+import abc
+import os
+import tempfile
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from medor_core.topology import edge_lengths, unique_edges
+from medor_sim_bridge.garments import Garment
+
+BACKENDS = ("mujoco", "pybullet")
+DEFAULT_BACKEND = "mujoco"
+
+
+class SimulationDivergedError(RuntimeError):
+    """The cloth state became non-physical (non-finite, through the table, far away, torn)."""
+
+
+class NothingToGrabError(ValueError):
+    """No cloth vertex lies within reach of the pick point."""
+
+
+@dataclass(frozen=True)
+class PrimitiveParams:
+    """The pick-and-place primitive (paper Table 5 and reference code)."""
+
+    control_dt: float = 0.01  # s per primitive step (Flex dt)
+    move_steps: int = 50
+    settle_steps: int = 30
+    picker_radius: float = 0.01  # m (paper)
+    pick_threshold: float = 0.00625  # m (paper): reach beyond the picker radius
+    record_interval: float = 0.05  # s of simulated time between recorded frames (GNN dt)
+
+
+@dataclass(frozen=True)
+class DivergenceLimits:
+    below_table: float = 0.01  # m a vertex may sink below z = 0
+    workspace_half_extent: float = 1.0  # m from the origin in x and y
+    max_height: float = 1.0  # m
+    max_edge_stretch: float = 2.5  # edge length / rest length
+
+
+@dataclass(frozen=True)
+class MujocoParams:
+    timestep: float = 0.002
+    iterations: int = 100  # Newton iterations
+    edge_solref: tuple[float, float] = (0.004, 1.0)
+    edge_damping: float = 0.001
+    vertex_radius: float = 0.002  # m, flex collision radius
+    contact_margin: float = 0.002
+    contact_solref: tuple[float, float] = (0.004, 1.0)
+    friction: float = 0.8
+    areal_density: float = 0.2  # kg / m^2 of one layer
+    grab_solref: tuple[float, float] = (0.004, 1.0)
+
+
+@dataclass(frozen=True)
+class PybulletParams:
+    timestep: float = 0.001  # elastic springs are explicit: dt <~ 2 sqrt(node mass / stiffness)
+    spring_elastic_stiffness: float = 10.0
+    spring_damping_stiffness: float = 0.1
+    spring_bending_stiffness: float = 1.0
+    self_collision: bool = False
+    collision_margin: float = 0.002  # m, below ~0.35 x edge length
+    friction: float = 0.8
+    areal_density: float = 0.2
+    picker_max_force: float = 100.0
+
+
+@dataclass(frozen=True, eq=False)
+class PickPlaceResult:
+    """picked_vertex: index of the vertex nearest the pick point.
+    frames: (T, V, 3) float32 positions every ``record_interval`` s, first = before the move.
+    picker: (T, 3) float32 picker positions at those times (NaN once released).
+    """
+
+    picked_vertex: int
+    grabbed: np.ndarray
+    frames: np.ndarray
+    picker: np.ndarray
+
+
+def garment_area(garment: Garment) -> float:
+    p = garment.rest_positions.astype(np.float64)
+    f = garment.faces
+    return float(0.5 * np.linalg.norm(np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]]), axis=1).sum())
+
+
+class ClothWorld(abc.ABC):
+    """One garment on a table with a picker. Subclasses implement the physics calls."""
+
+    backend: str = ""
+
+    def __init__(self, limits: DivergenceLimits = DivergenceLimits()):
+        self.limits = limits
+        self.garment: Garment | None = None
+        self._edges = np.zeros((0, 2), np.int64)
+        self._rest_lengths = np.zeros(0)
+
+    # -- backend API ---------------------------------------------------------------------------
+    @property
+    @abc.abstractmethod
+    def timestep(self) -> float:
+        """Physics timestep of the backend, s."""
+
+    @abc.abstractmethod
+    def _load(self, garment: Garment, positions: np.ndarray) -> None: ...
+
+    @abc.abstractmethod
+    def set_positions(self, positions: np.ndarray) -> None:
+        """Teleport the vertices to (V, 3) positions with zero velocity."""
+
+    @abc.abstractmethod
+    def positions(self) -> np.ndarray:
+        """(V, 3) float64 vertex positions, metres, in the garment's vertex order."""
+
+    @abc.abstractmethod
+    def _physics_step(self) -> None: ...
+
+    @abc.abstractmethod
+    def _attach(self, vertices: np.ndarray, picker_position: np.ndarray) -> None: ...
+
+    @abc.abstractmethod
+    def _move_picker(self, target: np.ndarray) -> None: ...
+
+    @abc.abstractmethod
+    def _detach(self) -> None: ...
+
+    def close(self) -> None:
+        """Free the backend's resources."""
+
+    # -- shared behaviour ----------------------------------------------------------------------
+    def load(self, garment: Garment, positions: np.ndarray | None = None) -> None:
+        """Put ``garment`` in the world; its rest pose gives the rest lengths. ``positions``
+        (V, 3) defaults to the rest pose."""
+        start = garment.rest_positions if positions is None else np.asarray(positions, np.float64)
+        if start.shape != garment.rest_positions.shape:
+            raise ValueError(f"positions: expected shape {garment.rest_positions.shape}, got {start.shape}")
+        self.garment = garment
+        self._edges = unique_edges(garment.faces)
+        self._rest_lengths = edge_lengths(garment.rest_positions, self._edges)
+        self._load(garment, start)
+
+    def edge_stretch(self, positions: np.ndarray | None = None) -> np.ndarray:
+        """(E,) edge length / rest length of the current (or given) positions."""
+        current = self.positions() if positions is None else positions
+        return edge_lengths(current, self._edges) / self._rest_lengths
+
+    def check_divergence(self, positions: np.ndarray | None = None) -> None:
+        positions = self.positions() if positions is None else positions
+        limits = self.limits
+        if not np.isfinite(positions).all():
+            raise SimulationDivergedError(f"{self.backend}: non-finite vertex positions")
+        if positions[:, 2].min() < -limits.below_table:
+            raise SimulationDivergedError(f"{self.backend}: vertex {positions[:, 2].min():.3f} m below the table")
+        if np.abs(positions[:, :2]).max() > limits.workspace_half_extent or positions[:, 2].max() > limits.max_height:
+            raise SimulationDivergedError(f"{self.backend}: vertex far outside the workspace")
+        stretch = self.edge_stretch(positions).max()
+        if stretch > limits.max_edge_stretch:
+            raise SimulationDivergedError(f"{self.backend}: edge stretched to {stretch:.2f} x its rest length")
+
+    def advance(self, duration: float, picker_target: np.ndarray | None = None) -> None:
+        """Run physics for ``duration`` s (whole backend steps), picker driven to ``picker_target``."""
+        if picker_target is not None:
+            self._move_picker(np.asarray(picker_target, np.float64))
+        for _ in range(max(1, int(round(duration / self.timestep)))):
+            self._physics_step()
+        self.check_divergence()
+
+    def settle(self, duration: float, control_dt: float = PrimitiveParams.control_dt) -> None:
+        for _ in range(max(1, int(round(duration / control_dt)))):
+            self.advance(control_dt)
+
+    def vertices_to_grab(self, pick: np.ndarray, params: PrimitiveParams) -> tuple[int, np.ndarray]:
+        """Nearest vertex to ``pick`` (within reach) and all vertices within the picker radius of it."""
+        positions = self.positions()
+        distance = np.linalg.norm(positions - pick, axis=1)
+        nearest = int(np.argmin(distance))
+        reach = params.picker_radius + params.pick_threshold
+        if distance[nearest] > reach:
+            raise NothingToGrabError(f"no cloth within {reach:.4f} m of the pick point "
+                                     f"(nearest vertex {distance[nearest]:.4f} m away)")
+        around = np.linalg.norm(positions - positions[nearest], axis=1) <= params.picker_radius
+        return nearest, np.flatnonzero(around)
+
+    def pick_and_place(self, pick: np.ndarray, place: np.ndarray,
+                       params: PrimitiveParams = PrimitiveParams()) -> PickPlaceResult:
+        """Execute the primitive; returns the trajectory sampled every ``record_interval`` s."""
+        pick, place = np.asarray(pick, np.float64), np.asarray(place, np.float64)
+        nearest, grabbed = self.vertices_to_grab(pick, params)
+        start = self.positions()[nearest]
+        record_every = max(1, int(round(params.record_interval / params.control_dt)))
+        frames, picker = [self.positions().astype(np.float32)], [start.astype(np.float32)]
+        self._attach(grabbed, start)
+        try:
+            for k in range(1, params.move_steps + 1):
+                target = start + (place - start) * k / params.move_steps
+                self.advance(params.control_dt, target)
+                if k % record_every == 0:
+                    frames.append(self.positions().astype(np.float32))
+                    picker.append(target.astype(np.float32))
+        finally:
+            self._detach()
+        for k in range(1, params.settle_steps + 1):
+            self.advance(params.control_dt)
+            if (params.move_steps + k) % record_every == 0:
+                frames.append(self.positions().astype(np.float32))
+                picker.append(np.full(3, np.nan, np.float32))
+        return PickPlaceResult(picked_vertex=nearest, grabbed=grabbed, frames=np.stack(frames),
+                               picker=np.stack(picker))
+
+
+# --- MuJoCo flex ---------------------------------------------------------------------------------
+
+def _obj_text(positions: np.ndarray, faces: np.ndarray) -> str:
+    vertices = "".join(f"v {x:.9g} {y:.9g} {z:.9g}\n" for x, y, z in positions)
+    return vertices + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in faces)
+
+
+class MujocoClothWorld(ClothWorld):
+    backend = "mujoco"
+
+    def __init__(self, params: MujocoParams = MujocoParams(), limits: DivergenceLimits = DivergenceLimits()):
+        super().__init__(limits)
+        self.params = params
+        self._model = self._data = None
+
+    @property
+    def timestep(self) -> float:
+        return self.params.timestep
+
+    def _xml(self, garment: Garment) -> str:
+        p = self.params
+        mass = p.areal_density * garment_area(garment)
+        grabs = "".join(f'<connect name="grab{i}" body1="picker" body2="cloth_{i}" anchor="0 0 0" active="false" '
+                        f'solref="{p.grab_solref[0]} {p.grab_solref[1]}"/>' for i in range(garment.num_vertices))
+        return f"""
+<mujoco model="cloth_world">
+  <option timestep="{p.timestep}" integrator="implicitfast" solver="Newton" iterations="{p.iterations}"
+          tolerance="1e-6"/>
+  <worldbody>
+    <geom name="table" type="plane" size="1 1 0.01" friction="{p.friction}"/>
+    <body name="picker" mocap="true" pos="0 0 0.6"/>
+    <flexcomp name="cloth" type="mesh" file="garment.obj" dim="2" radius="{p.vertex_radius}" mass="{mass}">
+      <edge equality="true" solref="{p.edge_solref[0]} {p.edge_solref[1]}" damping="{p.edge_damping}"/>
+      <contact selfcollide="auto" margin="{p.contact_margin}" friction="{p.friction}"
+               solref="{p.contact_solref[0]} {p.contact_solref[1]}"/>
+    </flexcomp>
+  </worldbody>
+  <equality>{grabs}</equality>
+</mujoco>"""
+
+    def _load(self, garment: Garment, positions: np.ndarray) -> None:
+        import mujoco
+
+        obj = _obj_text(garment.rest_positions.astype(np.float64), garment.faces)
+        self._model = mujoco.MjModel.from_xml_string(self._xml(garment), {"garment.obj": obj.encode()})
+        self._data = mujoco.MjData(self._model)
+        model = self._model
+        body_ids = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"cloth_{i}")
+                             for i in range(garment.num_vertices)])
+        joint_start = model.body_jntadr[body_ids]
+        if (model.body_jntnum[body_ids] != 3).any():
+            raise RuntimeError("mujoco: expected three slide joints per flex vertex")
+        self._qpos_index = model.jnt_qposadr[joint_start[:, None] + np.arange(3)]  # (V, 3)
+        self._qvel_index = model.jnt_dofadr[joint_start[:, None] + np.arange(3)]
+        self._body_origin = model.body_pos[body_ids].copy()
+        self._grab_ids = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_EQUALITY, f"grab{i}")
+                                   for i in range(garment.num_vertices)])
+        self._vertex_start = int(model.flex_vertadr[0])
+        self.set_positions(positions)
+
+    def set_positions(self, positions: np.ndarray) -> None:
+        import mujoco
+
+        data = self._data
+        data.qpos[self._qpos_index] = np.asarray(positions, np.float64) - self._body_origin
+        data.qvel[self._qvel_index] = 0.0
+        mujoco.mj_forward(self._model, data)
+
+    def positions(self) -> np.ndarray:
+        n = self.garment.num_vertices
+        return self._data.flexvert_xpos[self._vertex_start:self._vertex_start + n].copy()
+
+    def _physics_step(self) -> None:
+        import mujoco
+
+        mujoco.mj_step(self._model, self._data)
+
+    def _attach(self, vertices: np.ndarray, picker_position: np.ndarray) -> None:
+        import mujoco
+
+        self._data.mocap_pos[0] = picker_position
+        positions = self.positions()
+        for vertex in vertices:
+            eq = self._grab_ids[vertex]
+            self._model.eq_data[eq, 0:3] = positions[vertex] - picker_position  # anchor in the picker frame
+            self._model.eq_data[eq, 3:6] = 0.0  # the vertex body's origin
+            self._data.eq_active[eq] = 1
+        mujoco.mj_forward(self._model, self._data)
+
+    def _move_picker(self, target: np.ndarray) -> None:
+        self._data.mocap_pos[0] = target
+
+    def _detach(self) -> None:
+        self._data.eq_active[self._grab_ids] = 0
+
+
+# --- PyBullet ------------------------------------------------------------------------------------
+
+class PybulletClothWorld(ClothWorld):
+    backend = "pybullet"
+
+    def __init__(self, params: PybulletParams = PybulletParams(), limits: DivergenceLimits = DivergenceLimits()):
+        super().__init__(limits)
+        self.params = params
+        import pybullet
+
+        self._pb = pybullet
+        self._client = pybullet.connect(pybullet.DIRECT)
+        self._cloth = None
+        self._picker = self._picker_constraint = None
+        self._anchors: list[int] = []
+
+    @property
+    def timestep(self) -> float:
+        return self.params.timestep
+
+    def _load(self, garment: Garment, positions: np.ndarray) -> None:
+        pb, p, client = self._pb, self.params, self._client
+        pb.resetSimulation(pb.RESET_USE_DEFORMABLE_WORLD, physicsClientId=client)
+        pb.setTimeStep(p.timestep, physicsClientId=client)
+        table = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=[1.0, 1.0, 0.05], physicsClientId=client)
+        pb.createMultiBody(0, table, basePosition=[0, 0, -0.05], physicsClientId=client)
+        with tempfile.TemporaryDirectory() as tmp:
+            path = os.path.join(tmp, "garment.obj")
+            with open(path, "w") as file:
+                file.write(_obj_text(garment.rest_positions.astype(np.float64), garment.faces))
+            self._cloth = pb.loadSoftBody(
+                path, mass=p.areal_density * garment_area(garment), useNeoHookean=0, useMassSpring=1,
+                useBendingSprings=1, springElasticStiffness=p.spring_elastic_stiffness,
+                springDampingStiffness=p.spring_damping_stiffness, springDampingAllDirections=0,
+                springBendingStiffness=p.spring_bending_stiffness, useSelfCollision=int(p.self_collision),
+                collisionMargin=p.collision_margin, frictionCoeff=p.friction, useFaceContact=1,
+                physicsClientId=client)
+        pb.setGravity(0, 0, -9.81, physicsClientId=client)
+        sphere = pb.createCollisionShape(pb.GEOM_SPHERE, radius=0.001, physicsClientId=client)
+        self._picker = pb.createMultiBody(0.01, sphere, basePosition=[0, 0, 0.6], physicsClientId=client)
+        pb.setCollisionFilterGroupMask(self._picker, -1, 0, 0, physicsClientId=client)
+        self._picker_constraint = pb.createConstraint(self._picker, -1, -1, -1, pb.JOINT_FIXED, [0, 0, 0],
+                                                      [0, 0, 0], [0, 0, 0.6], physicsClientId=client)
+        if len(self.positions()) != garment.num_vertices:
+            raise RuntimeError("pybullet: the soft body's node count differs from the garment's")
+        self.set_positions(positions)
+
+    def set_positions(self, positions: np.ndarray) -> None:
+        pb = self._pb
+        pb.resetMeshData(self._cloth, vertices=np.asarray(positions, np.float64).tolist(),
+                         physicsClientId=self._client)
+        pb.resetBaseVelocity(self._cloth, [0, 0, 0], [0, 0, 0], physicsClientId=self._client)
+
+    def positions(self) -> np.ndarray:
+        pb = self._pb
+        _, vertices = pb.getMeshData(self._cloth, -1, flags=pb.MESH_DATA_SIMULATION_MESH,
+                                     physicsClientId=self._client)
+        return np.asarray(vertices, dtype=np.float64)
+
+    def _physics_step(self) -> None:
+        self._pb.stepSimulation(physicsClientId=self._client)
+
+    def _attach(self, vertices: np.ndarray, picker_position: np.ndarray) -> None:
+        pb = self._pb
+        pb.resetBasePositionAndOrientation(self._picker, picker_position.tolist(), [0, 0, 0, 1],
+                                           physicsClientId=self._client)
+        self._move_picker(picker_position)
+        self._anchors = [pb.createSoftBodyAnchor(self._cloth, int(v), self._picker, -1, physicsClientId=self._client)
+                         for v in vertices]
+
+    def _move_picker(self, target: np.ndarray) -> None:
+        self._pb.changeConstraint(self._picker_constraint, target.tolist(), maxForce=self.params.picker_max_force,
+                                  physicsClientId=self._client)
+
+    def _detach(self) -> None:
+        for anchor in self._anchors:
+            self._pb.removeConstraint(anchor, physicsClientId=self._client)
+        self._anchors = []
+
+    def close(self) -> None:
+        if self._client is not None:
+            self._pb.disconnect(physicsClientId=self._client)
+            self._client = None
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    backend: str = DEFAULT_BACKEND
+    mujoco: MujocoParams = field(default_factory=MujocoParams)
+    pybullet: PybulletParams = field(default_factory=PybulletParams)
+    limits: DivergenceLimits = field(default_factory=DivergenceLimits)
+
+
+def make_world(config: WorldConfig = WorldConfig()) -> ClothWorld:
+    if config.backend == "mujoco":
+        return MujocoClothWorld(config.mujoco, config.limits)
+    if config.backend == "pybullet":
+        return PybulletClothWorld(config.pybullet, config.limits)
+    raise ValueError(f"backend: {config.backend!r} is not one of {BACKENDS}")

@@ -1,0 +1,88 @@
+"""Cloth world: the pick-and-place primitive on both backends, divergence detection."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from medor_sim_bridge.garments import make_garment
+from medor_sim_bridge.world import (
+    BACKENDS,
+    NothingToGrabError,
+    PrimitiveParams,
+    SimulationDivergedError,
+    WorldConfig,
+    make_world,
+)
+
+FAST = PrimitiveParams(move_steps=20, settle_steps=10)
+
+
+def flat_sheet_world(backend: str):
+    """A small skirt laid flat on the table (front up), at rest."""
+    garment = make_garment("Skirt", 3, 0.025)
+    p = garment.rest_positions.astype(np.float64)
+    world = make_world(WorldConfig(backend=backend))
+    world.load(garment, np.column_stack([-p[:, 0], p[:, 2] - p[:, 2].mean(), p[:, 1] * 0.2 + 0.012]))
+    world.settle(0.3)
+    return garment, world
+
+
+@pytest.fixture(scope="module", params=BACKENDS)
+def settled(request):
+    garment, world = flat_sheet_world(request.param)
+    yield garment, world
+    world.close()
+
+
+def test_pick_and_place_moves_the_picked_point_to_the_place_point(settled):
+    garment, world = settled
+    positions = world.positions()
+    vertex = int(np.argmax(positions[:, 0]))  # rightmost point
+    pick = positions[vertex]
+    place = pick + np.array([-0.06, 0.03, 0.04])
+    result = world.pick_and_place(pick, place, FAST)
+    assert result.picked_vertex == vertex
+    at_release = result.frames[FAST.move_steps // 5][vertex]
+    assert np.linalg.norm(at_release - place) < 0.01
+    assert world.edge_stretch().max() < 1.25, "the cloth tore or overstretched"
+    assert np.isfinite(result.frames).all() and result.frames.shape[1:] == (garment.num_vertices, 3)
+    assert result.frames.shape[0] == 1 + (FAST.move_steps + FAST.settle_steps) // 5
+
+
+def test_positions_keep_the_garment_vertex_order(settled):
+    garment, world = settled
+    target = world.positions() + np.array([0.0, 0.0, 0.01])
+    world.set_positions(target)
+    np.testing.assert_allclose(world.positions(), target, atol=1e-6)
+
+
+def test_picking_thin_air_is_refused(settled):
+    _, world = settled
+    with pytest.raises(NothingToGrabError):
+        world.pick_and_place(np.array([0.4, 0.4, 0.0]), np.array([0.0, 0.0, 0.0]), FAST)
+
+
+@pytest.mark.parametrize("corrupt, complaint", [
+    (lambda p: p.__setitem__((0, 0), np.nan), "non-finite"),
+    (lambda p: p.__setitem__((0, 2), -0.5), "below the table"),
+    (lambda p: p.__setitem__((0, 0), 3.0), "outside the workspace"),
+    (lambda p: p.__setitem__((0, 2), 0.9), "stretched"),
+])
+def test_divergence_detection_fires_on_an_injected_bad_state(settled, corrupt, complaint):
+    _, world = settled
+    bad = world.positions()
+    corrupt(bad)
+    with pytest.raises(SimulationDivergedError, match=complaint):
+        world.check_divergence(bad)
+
+
+def test_mujoco_runs_are_deterministic():
+    runs = []
+    for _ in range(2):
+        garment, world = flat_sheet_world("mujoco")
+        positions = world.positions()
+        world.pick_and_place(positions[5], positions[5] + np.array([0.05, 0.0, 0.03]), FAST)
+        runs.append(world.positions())
+        world.close()
+    np.testing.assert_array_equal(runs[0], runs[1])
