@@ -20,5 +20,6 @@ setup(
     license="Apache-2.0",
     entry_points={"console_scripts": [
         "medor-garments = medor_sim_bridge.garments_cli:main",
+        "sim_node = medor_sim_bridge.sim_node:main",
     ]},
 )

@@ -25,8 +25,8 @@ from scipy.spatial import Delaunay, cKDTree
 
 from medor_core.types import CATEGORIES, InvalidDataError
 
-#: Sim-mesh edge length, metres: about 400 vertices for a mid-sized garment (simulator issue).
-DEFAULT_RESOLUTION_M = 0.015
+#: Sim-mesh edge length, metres: 190-550 vertices (mean ~350), a pick-and-place in a few seconds.
+DEFAULT_RESOLUTION_M = 0.018
 #: Vertex-clustering voxel of the planning (dynamics) mesh, metres (paper).
 PLANNING_VOXEL_M = 0.025
 

@@ -37,6 +37,7 @@ from medor_core.topology import edge_lengths, unique_edges
 from medor_sim_bridge.garments import Garment
 
 BACKENDS = ("mujoco", "pybullet")
+GRAVITY = 9.81  # m / s^2
 DEFAULT_BACKEND = "mujoco"
 
 
@@ -62,7 +63,7 @@ class PrimitiveParams:
 
 @dataclass(frozen=True)
 class DivergenceLimits:
-    below_table: float = 0.01  # m a vertex may sink below z = 0
+    below_table: float = 0.02  # m a vertex may sink below z = 0 (transient contact penetration at 10-20 g: ~1.1 cm)
     workspace_half_extent: float = 1.0  # m from the origin in x and y
     max_height: float = 1.0  # m
     max_edge_stretch: float = 2.5  # edge length / rest length
@@ -141,6 +142,10 @@ class ClothWorld(abc.ABC):
     @abc.abstractmethod
     def positions(self) -> np.ndarray:
         """(V, 3) float64 vertex positions, metres, in the garment's vertex order."""
+
+    @abc.abstractmethod
+    def set_gravity_scale(self, scale: float) -> None:
+        """Gravity = scale x 9.81 m/s^2 downwards (the paper flattens goals at 10-20 g)."""
 
     @abc.abstractmethod
     def _physics_step(self) -> None: ...
@@ -264,7 +269,7 @@ class MujocoClothWorld(ClothWorld):
                         f'solref="{p.grab_solref[0]} {p.grab_solref[1]}"/>' for i in range(garment.num_vertices))
         return f"""
 <mujoco model="cloth_world">
-  <option timestep="{p.timestep}" integrator="implicitfast" solver="Newton" iterations="{p.iterations}"
+  <option timestep="{p.timestep}" gravity="0 0 -{GRAVITY}" integrator="implicitfast" solver="Newton" iterations="{p.iterations}"
           tolerance="1e-6"/>
   <worldbody>
     <geom name="table" type="plane" size="1 1 0.01" friction="{p.friction}"/>
@@ -305,6 +310,9 @@ class MujocoClothWorld(ClothWorld):
         data.qpos[self._qpos_index] = np.asarray(positions, np.float64) - self._body_origin
         data.qvel[self._qvel_index] = 0.0
         mujoco.mj_forward(self._model, data)
+
+    def set_gravity_scale(self, scale: float) -> None:
+        self._model.opt.gravity[:] = (0.0, 0.0, -GRAVITY * scale)
 
     def positions(self) -> np.ndarray:
         n = self.garment.num_vertices
@@ -371,7 +379,7 @@ class PybulletClothWorld(ClothWorld):
                 springBendingStiffness=p.spring_bending_stiffness, useSelfCollision=int(p.self_collision),
                 collisionMargin=p.collision_margin, frictionCoeff=p.friction, useFaceContact=1,
                 physicsClientId=client)
-        pb.setGravity(0, 0, -9.81, physicsClientId=client)
+        self.set_gravity_scale(1.0)
         sphere = pb.createCollisionShape(pb.GEOM_SPHERE, radius=0.001, physicsClientId=client)
         self._picker = pb.createMultiBody(0.01, sphere, basePosition=[0, 0, 0.6], physicsClientId=client)
         pb.setCollisionFilterGroupMask(self._picker, -1, 0, 0, physicsClientId=client)
@@ -386,6 +394,9 @@ class PybulletClothWorld(ClothWorld):
         pb.resetMeshData(self._cloth, vertices=np.asarray(positions, np.float64).tolist(),
                          physicsClientId=self._client)
         pb.resetBaseVelocity(self._cloth, [0, 0, 0], [0, 0, 0], physicsClientId=self._client)
+
+    def set_gravity_scale(self, scale: float) -> None:
+        self._pb.setGravity(0, 0, -GRAVITY * scale, physicsClientId=self._client)
 
     def positions(self) -> np.ndarray:
         pb = self._pb

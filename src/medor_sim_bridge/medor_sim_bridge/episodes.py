@@ -1,0 +1,224 @@
+"""Episode initial states, flat coverage C_max, canonical goal sets and saved test-state sets.
+
+Protocol (paper and MEDOR's SoftGym fork, DESIGN.md section 6):
+
+- initial state: with equal probability a random drop (the canonical pose under a random 3D
+  rotation, dropped from ``drop_height``) or the flattened pose, then ``num_random_actions``
+  random pick-and-places whose pick points are Harris corners of the cloth mask (OpenCV) 90% of
+  the time and uniform cloth pixels otherwise, pick-to-place distance uniform in [25, 150] pixels
+  of the reference code's 720 x 720 image (0.019-0.11 m at 45 degrees and 0.65 m), random
+  horizontal direction, place ``place_lift`` above the pick;
+- flattened pose: the canonical pose laid front up (its top towards +y) and dropped at 10 g
+  (paper); C_max is its coverage;
+- canonical goal set: the canonical pose rotated about its vertical axis by k 360 / order
+  (Table 6), laid down and dropped at 10 g (ref code: 20 g, which pushes MuJoCo's soft contacts
+  2 cm into the table);
+- flattening test states keep C_0 / C_max < 0.7 (ref code).
+
+Test-state sets are generated once per (category, task, seed) and saved (``save_test_states``),
+so that every method is evaluated on the same states.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from medor_core.camera import PinholeCamera
+from medor_core.metrics import coverage
+from medor_sim_bridge.camera_render import render
+from medor_sim_bridge.garments import DEFAULT_RESOLUTION_M, Garment, make_garment
+from medor_sim_bridge.world import ClothWorld, NothingToGrabError, PrimitiveParams
+
+#: Coverage radius of the evaluation metric on the sim mesh. The paper uses Flex's particle radius,
+#: 0.005 m, on meshes of ~5 mm spacing; the sim mesh here is ~18 mm apart, where 0.005 m discs
+#: would leave a flat garment mostly uncovered. 0.01 m (the planner's radius) covers it.
+EVAL_COVERAGE_RADIUS_M = 0.01
+
+
+@dataclass(frozen=True)
+class EpisodeParams:
+    drop_height: float = 0.05  # m, lowest point above the table before a random drop
+    drop_settle_s: float = 1.0
+    flat_probability: float = 0.5
+    num_random_actions: int = 2
+    corner_probability: float = 0.9
+    pixel_distance_range: tuple[float, float] = (25.0, 150.0)
+    reference_image_size: int = 720  # the pixels above are the reference code's 720 x 720 image
+    reference_fov_deg: float = 45.0
+    place_lift: float = 0.03  # m above the pick point
+    flatten_gravity_scale: float = 10.0  # C_max (paper)
+    goal_gravity_scale: float = 10.0  # goal set (ref code: 20 g; MuJoCo's contacts let 20 g sink 2 cm)
+    flatten_settle_s: float = 0.6
+    max_coverage_ratio: float = 0.7  # flattening test states: C_0 / C_max below this
+    max_attempts: int = 20  # per test state, to find one that passes the ratio
+
+    @property
+    def metres_per_reference_pixel(self) -> float:
+        return 2 * 0.65 * math.tan(math.radians(self.reference_fov_deg) / 2) / self.reference_image_size
+
+
+def lying_pose(rest_positions: np.ndarray, yaw: float = 0.0, height: float = 0.01) -> np.ndarray:
+    """(V, 3) canonical pose rotated by ``yaw`` about its vertical axis, then laid front up with its
+    top towards +y, centred on the table origin, lowest point ``height`` above the table."""
+    p = Rotation.from_euler("z", yaw).apply(np.asarray(rest_positions, np.float64))
+    laid = np.column_stack([-p[:, 0], p[:, 2], p[:, 1]])  # a proper rotation: x -> -x, z -> y, y -> z
+    laid[:, :2] -= (laid[:, :2].max(axis=0) + laid[:, :2].min(axis=0)) / 2
+    laid[:, 2] += height - laid[:, 2].min()
+    return laid
+
+
+def drop(world: ClothWorld, positions: np.ndarray, gravity_scale: float, seconds: float,
+         control_dt: float = PrimitiveParams.control_dt) -> np.ndarray:
+    """Release the cloth at ``positions`` under scaled gravity; returns the settled positions."""
+    world.set_positions(positions)
+    world.set_gravity_scale(gravity_scale)
+    try:
+        world.settle(seconds, control_dt)
+    finally:
+        world.set_gravity_scale(1.0)
+    world.settle(0.05, control_dt)
+    return world.positions()
+
+
+def flattened_pose(world: ClothWorld, garment: Garment, params: EpisodeParams, yaw: float = 0.0,
+                   gravity_scale: float | None = None) -> np.ndarray:
+    scale = params.flatten_gravity_scale if gravity_scale is None else gravity_scale
+    return drop(world, lying_pose(garment.rest_positions, yaw), scale, params.flatten_settle_s)
+
+
+def goal_set(world: ClothWorld, garment: Garment, params: EpisodeParams) -> np.ndarray:
+    """(order, V, 3) float32 canonical goals, one per symmetry rotation."""
+    order = garment.symmetry_order
+    return np.stack([flattened_pose(world, garment, params, 2 * math.pi * k / order, params.goal_gravity_scale)
+                     for k in range(order)]).astype(np.float32)
+
+
+def harris_corner_pixels(mask: np.ndarray) -> np.ndarray:
+    """(C, 2) int (row, column) cloth pixels that are Harris corners of the cloth mask."""
+    import cv2
+
+    response = cv2.cornerHarris(mask.astype(np.float32), blockSize=3, ksize=3, k=0.04)
+    corners = np.argwhere((response > 0.01 * response.max()) & mask) if response.max() > 0 else np.zeros((0, 2))
+    return corners.astype(int)
+
+
+def random_action(world: ClothWorld, camera: PinholeCamera, rng: np.random.Generator,
+                  params: EpisodeParams) -> tuple[np.ndarray, np.ndarray]:
+    """A random pick (a cloth vertex under a Harris-corner or uniform cloth pixel) and place point."""
+    garment = world.garment
+    positions = world.positions()
+    frame = render(camera, positions, garment.faces)
+    cloth_pixels = np.argwhere(frame.mask)
+    corners = harris_corner_pixels(frame.mask)
+    pool = corners if len(corners) and rng.random() < params.corner_probability else cloth_pixels
+    row, column = pool[rng.integers(len(pool))]
+    depth = np.full(frame.depth.shape, np.nan, np.float32)
+    depth[row, column] = frame.depth[row, column]
+    point, _ = camera.back_project(depth)
+    pick = positions[np.argmin(np.linalg.norm(positions - point[0], axis=1))]
+    distance = rng.uniform(*params.pixel_distance_range) * params.metres_per_reference_pixel
+    angle = rng.uniform(0, 2 * math.pi)
+    place = pick + np.array([distance * math.cos(angle), distance * math.sin(angle), params.place_lift])
+    return pick, place
+
+
+def random_initial_state(world: ClothWorld, garment: Garment, camera: PinholeCamera, rng: np.random.Generator,
+                         params: EpisodeParams, primitive: PrimitiveParams = PrimitiveParams(),
+                         flat_pose: np.ndarray | None = None) -> np.ndarray:
+    """Load ``garment`` and bring it to a random initial state (protocol above); returns positions."""
+    world.load(garment)
+    if rng.random() < params.flat_probability:
+        start = flat_pose if flat_pose is not None else flattened_pose(world, garment, params)
+        world.set_positions(start)
+    else:
+        rotated = Rotation.random(random_state=int(rng.integers(2**31))).apply(garment.rest_positions.astype(float))
+        rotated[:, :2] -= rotated[:, :2].mean(axis=0)
+        rotated[:, 2] += params.drop_height - rotated[:, 2].min()
+        drop(world, rotated, 1.0, params.drop_settle_s, primitive.control_dt)
+    for _ in range(params.num_random_actions):
+        pick, place = random_action(world, camera, rng, params)
+        try:
+            world.pick_and_place(pick, place, primitive)
+        except NothingToGrabError:
+            continue
+    return world.positions()
+
+
+@dataclass(frozen=True, eq=False)
+class TestState:
+    """A saved initial state. positions: (V, 3) float32; goals: (order, V, 3) float32."""
+
+    category: str
+    garment_seed: int
+    resolution: float
+    positions: np.ndarray
+    coverage_0: float
+    coverage_max: float
+    goals: np.ndarray
+
+    def garment(self) -> Garment:
+        return make_garment(self.category, self.garment_seed, self.resolution)
+
+
+@dataclass(frozen=True)
+class TestStateSpec:
+    category: str
+    task: str
+    count: int
+    seed: int = 0
+    resolution: float = DEFAULT_RESOLUTION_M
+    params: EpisodeParams = field(default_factory=EpisodeParams)
+
+
+def generate_test_states(world: ClothWorld, camera: PinholeCamera, spec: TestStateSpec,
+                         primitive: PrimitiveParams = PrimitiveParams()) -> list[TestState]:
+    """``spec.count`` states; state i uses garment seed ``spec.seed * 100_000 + i`` (deterministic)."""
+    states = []
+    for index in range(spec.count):
+        garment_seed = spec.seed * 100_000 + index
+        garment = make_garment(spec.category, garment_seed, spec.resolution)
+        world.load(garment)
+        goals = goal_set(world, garment, spec.params)
+        coverage_max = coverage(goals[0], EVAL_COVERAGE_RADIUS_M)
+        rng = np.random.default_rng([spec.seed, index])
+        for _ in range(spec.params.max_attempts):
+            positions = random_initial_state(world, garment, camera, rng, spec.params, primitive, goals[0])
+            coverage_0 = coverage(positions, EVAL_COVERAGE_RADIUS_M)
+            if spec.task != "flattening" or coverage_0 < spec.params.max_coverage_ratio * coverage_max:
+                break
+        else:
+            raise RuntimeError(f"{spec.category} state {index}: no initial state with C_0 / C_max < "
+                               f"{spec.params.max_coverage_ratio} in {spec.params.max_attempts} attempts")
+        states.append(TestState(spec.category, garment_seed, spec.resolution, positions.astype(np.float32),
+                                float(coverage_0), float(coverage_max), goals))
+    return states
+
+
+def save_test_states(path: str | Path, states: list[TestState]) -> None:
+    """Write atomically to ``path`` (.npz)."""
+    path = Path(path)
+    arrays = {}
+    meta = []
+    for i, state in enumerate(states):
+        arrays[f"positions_{i}"] = state.positions
+        arrays[f"goals_{i}"] = state.goals
+        meta.append({"category": state.category, "garment_seed": state.garment_seed, "resolution": state.resolution,
+                     "coverage_0": state.coverage_0, "coverage_max": state.coverage_max})
+    arrays["meta"] = np.array(json.dumps(meta))
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def load_test_states(path: str | Path) -> list[TestState]:
+    with np.load(path) as data:
+        meta = json.loads(str(data["meta"]))
+        return [TestState(m["category"], m["garment_seed"], m["resolution"], data[f"positions_{i}"],
+                          m["coverage_0"], m["coverage_max"], data[f"goals_{i}"]) for i, m in enumerate(meta)]
