@@ -21,5 +21,6 @@ setup(
     entry_points={"console_scripts": [
         "medor-garments = medor_sim_bridge.garments_cli:main",
         "sim_node = medor_sim_bridge.sim_node:main",
+        "medor-collect = medor_sim_bridge.collect:main",
     ]},
 )

@@ -6,8 +6,10 @@ Protocol (paper and MEDOR's SoftGym fork, DESIGN.md section 6):
   rotation, dropped from ``drop_height``) or the flattened pose, then ``num_random_actions``
   random pick-and-places whose pick points are Harris corners of the cloth mask (OpenCV) 90% of
   the time and uniform cloth pixels otherwise, pick-to-place distance uniform in [25, 150] pixels
-  of the reference code's 720 x 720 image (0.019-0.11 m at 45 degrees and 0.65 m), random
-  horizontal direction, place ``place_lift`` above the pick;
+  of the 200 x 200 model image (0.067-0.40 m at 45 degrees and 0.65 m; counted in the reference
+  code's 720 px image, 0.019-0.11 m, the crumpled states kept C_0 / C_max near 0.8, too flat for
+  the 0.7 test-state filter), random horizontal direction, place ``place_lift`` above the pick and
+  inside the workspace;
 - flattened pose: the canonical pose laid front up (its top towards +y) and dropped at 10 g
   (paper); C_max is its coverage;
 - canonical goal set: the canonical pose rotated about its vertical axis by k 360 / order
@@ -47,10 +49,11 @@ class EpisodeParams:
     drop_height: float = 0.05  # m, lowest point above the table before a random drop
     drop_settle_s: float = 1.0
     flat_probability: float = 0.5
-    num_random_actions: int = 2
+    num_random_actions: int = 3
+    workspace_half_extent: float = 0.2  # m, random places stay this close to the centre
     corner_probability: float = 0.9
     pixel_distance_range: tuple[float, float] = (25.0, 150.0)
-    reference_image_size: int = 720  # the pixels above are the reference code's 720 x 720 image
+    reference_image_size: int = 200  # pixels above are of the model's 200 x 200 image (0.067-0.40 m)
     reference_fov_deg: float = 45.0
     place_lift: float = 0.03  # m above the pick point
     flatten_gravity_scale: float = 10.0  # C_max (paper)
@@ -126,6 +129,7 @@ def random_action(world: ClothWorld, camera: PinholeCamera, rng: np.random.Gener
     distance = rng.uniform(*params.pixel_distance_range) * params.metres_per_reference_pixel
     angle = rng.uniform(0, 2 * math.pi)
     place = pick + np.array([distance * math.cos(angle), distance * math.sin(angle), params.place_lift])
+    place[:2] = np.clip(place[:2], -params.workspace_half_extent, params.workspace_half_extent)
     return pick, place
 
 

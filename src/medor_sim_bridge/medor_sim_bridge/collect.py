@@ -1,0 +1,342 @@
+"""Dataset collection (``medor-collect``): sharded, resumable, parallel trajectories of random actions.
+
+A trajectory (``Trajectory``) is one garment instance brought to a random initial state
+(``episodes.random_initial_state``), then ``length`` frames, each followed by a random
+pick-and-place. The actions follow the planner's distribution (DESIGN.md section 9: pick on a
+Harris corner 90% of the time, else a random cloth pixel; direction x, y ~ U(-0.5, 0.5),
+z ~ U(0, 0.5) normalised, distance U[0.05, 0.2] m), so that the dynamics model sees what it will
+be asked to predict. Per frame: depth, mask, canonical-coordinate image, sim-mesh and
+planning-mesh positions. Per action: pick, place, picked vertex, and the planning-mesh positions
+and picker position every 0.05 s of simulated time.
+
+Shard ``k`` of a category holds trajectories ``[k * shard_size, (k + 1) * shard_size)``; trajectory
+``i`` is seeded by (category, i) alone, so any worker produces the same data for it. A shard is
+written to a hidden temporary file and renamed into place, so a kill at any moment leaves only
+whole shards visible; a restart skips the shards that exist, removes stale temporary files and
+produces the rest. ``manifest.json`` (rewritten atomically after every shard) lists the shards and
+the collection settings; a restart with other settings is refused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from medor_core.camera import PinholeCamera
+from medor_core.types import CATEGORIES
+from medor_sim_bridge.camera_render import render
+from medor_sim_bridge.episodes import EpisodeParams, harris_corner_pixels, random_initial_state
+from medor_sim_bridge.garments import DEFAULT_RESOLUTION_M, downsample, make_garment
+from medor_sim_bridge.world import (
+    PrimitiveParams,
+    SimulationDivergedError,
+    WorldConfig,
+    make_world,
+)
+
+MANIFEST = "manifest.json"
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """Everything that determines the data; stored in the manifest and checked on resume."""
+
+    categories: tuple[str, ...] = ("Trousers",)
+    trajectories: int = 4000  # per category (paper: 4000 training, 400 test)
+    length: int = 5  # frames (and actions) per trajectory
+    shard_size: int = 4
+    seed: int = 0
+    backend: str = "mujoco"
+    resolution: float = DEFAULT_RESOLUTION_M
+    image_size: int = 200
+    fov_deg: float = 45.0
+    move_steps: int = 50
+    settle_steps: int = 30
+    num_random_actions: int = 2  # crumpling actions of the initial state
+    max_attempts: int = 5  # a diverged trajectory is redone with the next attempt seed
+
+    def primitive(self) -> PrimitiveParams:
+        return PrimitiveParams(move_steps=self.move_steps, settle_steps=self.settle_steps)
+
+    def to_json(self) -> dict:
+        data = asdict(self)
+        data["categories"] = list(self.categories)
+        return data
+
+
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """One trajectory; T = length, S = frames per action (every 0.05 s), V / M sim / planning vertices.
+
+    rest_positions (V, 3), faces (F, 3), canonical_coords (V, 3): the garment instance;
+    planning_rest (M, 3), planning_faces (G, 3), registration (M,): its planning mesh;
+    depth (T, H, W) float32 m, mask (T, H, W) bool, canonical_image (T, H, W, 3) float16 (NaN off cloth);
+    sim_positions (T, V, 3), planning_positions (T, M, 3) float32 at each frame;
+    picks, places (T, 3); picked_vertex (T,) sim index; picked_planning_vertex (T,);
+    action_planning_positions (T, S, M, 3) and action_picker (T, S, 3, NaN after release).
+    """
+
+    category: str
+    index: int
+    attempt: int
+    rest_positions: np.ndarray
+    faces: np.ndarray
+    canonical_coords: np.ndarray
+    planning_rest: np.ndarray
+    planning_faces: np.ndarray
+    registration: np.ndarray
+    depth: np.ndarray
+    mask: np.ndarray
+    canonical_image: np.ndarray
+    sim_positions: np.ndarray
+    planning_positions: np.ndarray
+    picks: np.ndarray
+    places: np.ndarray
+    picked_vertex: np.ndarray
+    picked_planning_vertex: np.ndarray
+    action_planning_positions: np.ndarray
+    action_picker: np.ndarray
+
+
+_ARRAY_FIELDS = [f.name for f in fields(Trajectory) if f.name not in ("category", "index", "attempt")]
+
+
+def planner_style_action(positions: np.ndarray, mask: np.ndarray, depth: np.ndarray, camera: PinholeCamera,
+                         rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    corners = harris_corner_pixels(mask)
+    pool = corners if len(corners) and rng.random() < 0.9 else np.argwhere(mask)
+    row, column = pool[rng.integers(len(pool))]
+    single = np.full(depth.shape, np.nan, np.float32)
+    single[row, column] = depth[row, column]
+    point, _ = camera.back_project(single)
+    pick = positions[np.argmin(np.linalg.norm(positions - point[0], axis=1))]
+    direction = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(0.0, 0.5)])
+    direction /= max(np.linalg.norm(direction), 1e-9)
+    return pick, pick + direction * rng.uniform(0.05, 0.2)
+
+
+def collect_trajectory(world, camera: PinholeCamera, config: CollectConfig, category: str, index: int) -> Trajectory:
+    """Trajectory ``index`` of ``category``; redone with the next attempt seed after a divergence."""
+    garment = make_garment(category, config.seed * 1_000_000 + index, config.resolution)
+    planning = downsample(garment)
+    episode = EpisodeParams(num_random_actions=config.num_random_actions)
+    for attempt in range(config.max_attempts):
+        rng = np.random.default_rng([config.seed, CATEGORIES.index(category), index, attempt])
+        try:
+            random_initial_state(world, garment, camera, rng, episode, config.primitive())
+            record: dict[str, list] = {name: [] for name in ("depth", "mask", "canonical_image", "sim_positions",
+                                                             "picks", "places", "picked_vertex",
+                                                             "action_planning_positions", "action_picker")}
+            for _ in range(config.length):
+                positions = world.positions()
+                frame = render(camera, positions, garment.faces, garment.canonical_coords)
+                pick, place = planner_style_action(positions, frame.mask, frame.depth, camera, rng)
+                result = world.pick_and_place(pick, place, config.primitive())  # the pick is a vertex
+                record["depth"].append(frame.depth)
+                record["mask"].append(frame.mask)
+                record["canonical_image"].append(frame.canonical.astype(np.float16))
+                record["sim_positions"].append(positions.astype(np.float32))
+                record["picks"].append(pick)
+                record["places"].append(place)
+                record["picked_vertex"].append(result.picked_vertex)
+                record["action_planning_positions"].append(result.frames[:, planning.registration])
+                record["action_picker"].append(result.picker)
+            arrays = {name: np.stack(values) for name, values in record.items()}
+        except SimulationDivergedError:
+            continue
+        picked_planning = np.array([np.argmin(np.linalg.norm(planning.rest_positions - garment.rest_positions[v],
+                                                             axis=1)) for v in arrays["picked_vertex"]])
+        return Trajectory(
+            category=category, index=index, attempt=attempt, rest_positions=garment.rest_positions,
+            faces=garment.faces, canonical_coords=garment.canonical_coords, planning_rest=planning.rest_positions,
+            planning_faces=planning.faces, registration=planning.registration,
+            planning_positions=arrays["sim_positions"][:, planning.registration],
+            picks=arrays["picks"].astype(np.float32), places=arrays["places"].astype(np.float32),
+            picked_planning_vertex=picked_planning,
+            **{k: arrays[k] for k in ("depth", "mask", "canonical_image", "sim_positions", "picked_vertex",
+                                      "action_planning_positions", "action_picker")})
+    raise SimulationDivergedError(f"{category} trajectory {index}: diverged in all {config.max_attempts} attempts")
+
+
+# --- shards ------------------------------------------------------------------------------------
+
+def shard_name(category: str, shard: int) -> str:
+    return f"{category.lower()}-{shard:05d}.npz"
+
+
+def write_shard(path: Path, trajectories: list[Trajectory]) -> None:
+    """Atomically write ``trajectories`` to ``path`` (hidden temporary file, then rename)."""
+    arrays = {"meta": np.array(json.dumps([{"category": t.category, "index": t.index, "attempt": t.attempt}
+                                           for t in trajectories]))}
+    for j, trajectory in enumerate(trajectories):
+        for name in _ARRAY_FIELDS:
+            arrays[f"{j}.{name}"] = getattr(trajectory, name)
+    tmp = path.with_name(f".{path.name}.tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def read_shard(path: str | Path) -> list[Trajectory]:
+    with np.load(path) as data:
+        meta = json.loads(str(data["meta"]))
+        return [Trajectory(category=m["category"], index=m["index"], attempt=m["attempt"],
+                           **{name: data[f"{j}.{name}"] for name in _ARRAY_FIELDS}) for j, m in enumerate(meta)]
+
+
+def read_dataset(directory: str | Path) -> list[Trajectory]:
+    manifest = json.loads((Path(directory) / MANIFEST).read_text())
+    return [t for shard in manifest["shards"] for t in read_shard(Path(directory) / shard["file"])]
+
+
+def _planned_shards(config: CollectConfig) -> list[tuple[str, int, int, int]]:
+    """(category, shard, first index, count) for the whole collection."""
+    plan = []
+    for category in config.categories:
+        for shard, first in enumerate(range(0, config.trajectories, config.shard_size)):
+            plan.append((category, shard, first, min(config.shard_size, config.trajectories - first)))
+    return plan
+
+
+def write_manifest(directory: Path, config: CollectConfig) -> dict:
+    shards = [{"file": shard_name(c, s), "category": c, "first_index": first, "count": n}
+              for c, s, first, n in _planned_shards(config) if (directory / shard_name(c, s)).exists()]
+    manifest = {"format": FORMAT_VERSION, "config": config.to_json(), "shards": shards,
+                "trajectories": sum(s["count"] for s in shards),
+                "complete": len(shards) == len(_planned_shards(config))}
+    tmp = directory / f".{MANIFEST}.tmp"
+    tmp.write_text(json.dumps(manifest, indent=1))
+    os.replace(tmp, directory / MANIFEST)
+    return manifest
+
+
+def check_resumable(directory: Path, config: CollectConfig) -> None:
+    """Refuse to resume a collection made with other settings (names the differing field)."""
+    path = directory / MANIFEST
+    if not path.exists():
+        return
+    try:
+        stored = json.loads(path.read_text())["config"]
+    except (json.JSONDecodeError, KeyError) as error:
+        raise SystemExit(f"medor-collect: {path}: unreadable manifest ({error}); move it away to start over")
+    for key, value in config.to_json().items():
+        if key in ("trajectories",):
+            continue  # asking for more (or fewer) trajectories extends (or stops) the same collection
+        if stored.get(key) != value:
+            raise SystemExit(f"medor-collect: {path}: field '{key}' is {stored.get(key)!r} there but {value!r} "
+                             "now; use another --out or the same settings")
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(config: CollectConfig) -> None:
+    _WORKER["world"] = make_world(WorldConfig(backend=config.backend))
+    _WORKER["camera"] = PinholeCamera.top_down(config.image_size, config.image_size, config.fov_deg)
+    _WORKER["config"] = config
+
+
+def _produce_shard(job: tuple[str, int, int, int, str]) -> tuple[str, int]:
+    category, shard, first, count, directory = job
+    config = _WORKER["config"]
+    trajectories = [collect_trajectory(_WORKER["world"], _WORKER["camera"], config, category, first + i)
+                    for i in range(count)]
+    write_shard(Path(directory) / shard_name(category, shard), trajectories)
+    return shard_name(category, shard), count
+
+
+def collect(directory: str | Path, config: CollectConfig, workers: int = 1, progress: bool = True) -> dict:
+    """Produce every missing shard; returns the final manifest."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    check_resumable(directory, config)
+    for stale in directory.glob(".*.tmp*"):
+        stale.unlink()
+    jobs = [(c, s, first, n, str(directory)) for c, s, first, n in _planned_shards(config)
+            if not (directory / shard_name(c, s)).exists()]
+    manifest = write_manifest(directory, config)
+    bar = tqdm(total=sum(n for *_, n in _planned_shards(config)), initial=manifest["trajectories"], unit="traj", disable=not progress, smoothing=0.1)
+    if jobs:
+        if workers <= 1:
+            _init_worker(config)
+            results = map(_produce_shard, jobs)
+        else:
+            pool = multiprocessing.get_context("spawn").Pool(workers, _init_worker, (config,))
+            results = pool.imap_unordered(_produce_shard, jobs)
+        for _, count in results:
+            bar.update(count)
+            manifest = write_manifest(directory, config)
+        if workers > 1:
+            pool.close()
+            pool.join()
+    bar.close()
+    return manifest
+
+
+def preview(directory: str | Path, path: str | Path, frames: int = 5) -> None:
+    """PNG strip of the first trajectory: a row per frame (depth, mask, canonical image)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    manifest = json.loads((Path(directory) / MANIFEST).read_text())
+    trajectory = read_shard(Path(directory) / manifest["shards"][0]["file"])[0]
+    count = min(frames, len(trajectory.depth))
+    fig, axes = plt.subplots(count, 3, figsize=(7.5, 2.5 * count), squeeze=False)
+    for t in range(count):
+        canonical = np.nan_to_num(trajectory.canonical_image[t].astype(np.float32), nan=1.0)
+        for ax, image, title in zip(axes[t], (trajectory.depth[t], trajectory.mask[t], canonical),
+                                    ("depth (m)", "mask", "canonical coordinates")):
+            shown = ax.imshow(image, cmap="viridis_r" if title.startswith("depth") else None)
+            if title.startswith("depth"):
+                fig.colorbar(shown, ax=ax, fraction=0.046)
+            ax.set_title(f"frame {t}: {title}", fontsize=8)
+            ax.axis("off")
+    fig.suptitle(f"{trajectory.category} trajectory {trajectory.index}", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="Collect sharded, resumable cloth trajectories (medor-collect).")
+    parser.add_argument("--out", required=True, help="dataset directory (resumed if it exists)")
+    parser.add_argument("--categories", nargs="+", default=list(CollectConfig.categories), choices=CATEGORIES)
+    parser.add_argument("--trajectories", type=int, default=CollectConfig.trajectories, help="per category")
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--preview", metavar="PNG", help="write a PNG strip of the first trajectory and exit")
+    defaults = CollectConfig()
+    for name in ("length", "shard_size", "seed", "image_size", "move_steps", "settle_steps", "num_random_actions"):
+        parser.add_argument("--" + name.replace("_", "-"), type=int, default=getattr(defaults, name))
+    for name in ("resolution", "fov_deg"):
+        parser.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(defaults, name))
+    parser.add_argument("--backend", default=defaults.backend, choices=("mujoco", "pybullet"))
+    args = parser.parse_args(argv)
+    if args.preview:
+        preview(args.out, args.preview)
+        print(f"wrote {args.preview}")
+        return 0
+    config = CollectConfig(categories=tuple(args.categories), trajectories=args.trajectories, length=args.length,
+                           shard_size=args.shard_size, seed=args.seed, backend=args.backend,
+                           resolution=args.resolution, image_size=args.image_size, fov_deg=args.fov_deg,
+                           move_steps=args.move_steps, settle_steps=args.settle_steps,
+                           num_random_actions=args.num_random_actions)
+    start = time.perf_counter()
+    manifest = collect(args.out, config, args.workers)
+    print(f"medor-collect: {manifest['trajectories']} trajectories in {len(manifest['shards'])} shards at "
+          f"{args.out} ({'complete' if manifest['complete'] else 'incomplete'}, {time.perf_counter() - start:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
