@@ -152,12 +152,19 @@ def random_initial_state(world: ClothWorld, garment: Garment, camera: PinholeCam
             world.pick_and_place(pick, place, primitive)
         except NothingToGrabError:
             continue
-    return world.positions()
+    # slide the cloth back to the centre of the workspace (a rigid shift in the table plane), so
+    # that drops and drags never leave it half outside the camera's view
+    positions = world.positions()
+    positions[:, :2] -= (positions[:, :2].max(axis=0) + positions[:, :2].min(axis=0)) / 2
+    world.set_positions(positions)
+    return positions
 
 
 @dataclass(frozen=True, eq=False)
 class TestState:
     """A saved initial state. positions: (V, 3) float32; goals: (order, V, 3) float32."""
+
+    __test__ = False  # not a pytest class
 
     category: str
     garment_seed: int
@@ -173,6 +180,9 @@ class TestState:
 
 @dataclass(frozen=True)
 class TestStateSpec:
+    """Which test states to generate."""
+
+    __test__ = False  # not a pytest class
     category: str
     task: str
     count: int

@@ -216,9 +216,10 @@ class ClothWorld(abc.ABC):
         around = np.linalg.norm(positions - positions[nearest], axis=1) <= params.picker_radius
         return nearest, np.flatnonzero(around)
 
-    def pick_and_place(self, pick: np.ndarray, place: np.ndarray,
-                       params: PrimitiveParams = PrimitiveParams()) -> PickPlaceResult:
-        """Execute the primitive; returns the trajectory sampled every ``record_interval`` s."""
+    def pick_and_place(self, pick: np.ndarray, place: np.ndarray, params: PrimitiveParams = PrimitiveParams(),
+                       on_step=None) -> PickPlaceResult:
+        """Execute the primitive; returns the trajectory sampled every ``record_interval`` s.
+        ``on_step(positions)`` is called after every control step when given (benchmarks)."""
         pick, place = np.asarray(pick, np.float64), np.asarray(place, np.float64)
         nearest, grabbed = self.vertices_to_grab(pick, params)
         start = self.positions()[nearest]
@@ -229,6 +230,8 @@ class ClothWorld(abc.ABC):
             for k in range(1, params.move_steps + 1):
                 target = start + (place - start) * k / params.move_steps
                 self.advance(params.control_dt, target)
+                if on_step is not None:
+                    on_step(self.positions())
                 if k % record_every == 0:
                     frames.append(self.positions().astype(np.float32))
                     picker.append(target.astype(np.float32))
@@ -236,6 +239,8 @@ class ClothWorld(abc.ABC):
             self._detach()
         for k in range(1, params.settle_steps + 1):
             self.advance(params.control_dt)
+            if on_step is not None:
+                on_step(self.positions())
             if (params.move_steps + k) % record_every == 0:
                 frames.append(self.positions().astype(np.float32))
                 picker.append(np.full(3, np.nan, np.float32))

@@ -1,0 +1,79 @@
+"""Episodes: poses, Harris picks, deterministic initial states, goal sets, saved test states."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from medor_core.camera import PinholeCamera
+from medor_core.topology import edge_lengths, unique_edges
+from medor_sim_bridge.episodes import (
+    EpisodeParams,
+    TestStateSpec,
+    generate_test_states,
+    harris_corner_pixels,
+    load_test_states,
+    lying_pose,
+    random_initial_state,
+    save_test_states,
+)
+from medor_sim_bridge.garments import make_garment
+from medor_sim_bridge.world import PrimitiveParams, WorldConfig, make_world
+
+FAST = PrimitiveParams(move_steps=10, settle_steps=5)
+QUICK = EpisodeParams(drop_settle_s=0.3, flatten_settle_s=0.2, num_random_actions=1)
+CAMERA = PinholeCamera.top_down(48, 48)
+
+
+def test_lying_pose_is_a_rigid_motion_with_the_front_up():
+    garment = make_garment("Dress", 0, 0.03)
+    laid = lying_pose(garment.rest_positions, yaw=0.0, height=0.01)
+    edges = unique_edges(garment.faces)
+    np.testing.assert_allclose(edge_lengths(laid, edges), edge_lengths(garment.rest_positions, edges), rtol=1e-6)
+    assert laid[:, 2].min() == pytest.approx(0.01)
+    assert laid[garment.layer == 1, 2].mean() > laid[garment.layer == -1, 2].mean()
+    top = garment.rest_positions[:, 2] > garment.rest_positions[:, 2].mean()
+    assert laid[top, 1].mean() > laid[~top, 1].mean(), "the garment's top points to +y (up in the image)"
+
+
+def test_harris_corners_of_a_square_mask_are_near_its_corners():
+    mask = np.zeros((40, 40), bool)
+    mask[10:30, 10:30] = True
+    corners = harris_corner_pixels(mask)
+    assert len(corners)
+    distance = np.min([np.abs(corners - c).max(axis=1) for c in ([10, 10], [10, 29], [29, 10], [29, 29])], axis=0)
+    assert distance.max() <= 3
+
+
+def test_initial_state_is_deterministic_per_seed():
+    garment = make_garment("Skirt", 2, 0.03)
+    states = []
+    for _ in range(2):
+        world = make_world(WorldConfig())
+        states.append(random_initial_state(world, garment, CAMERA, np.random.default_rng(11), QUICK, FAST))
+        world.close()
+    np.testing.assert_array_equal(states[0], states[1])
+    assert np.abs(states[0][:, :2].max(axis=0) + states[0][:, :2].min(axis=0)).max() < 1e-6, "centred"
+
+
+def test_test_states_are_reproducible_and_round_trip_through_a_file(tmp_path):
+    spec = TestStateSpec("Trousers", "canonicalization", count=1, seed=3, resolution=0.03, params=QUICK)
+    world = make_world(WorldConfig())
+    first = generate_test_states(world, CAMERA, spec, FAST)
+    second = generate_test_states(world, CAMERA, spec, FAST)
+    np.testing.assert_array_equal(first[0].positions, second[0].positions)
+    state = first[0]
+    assert state.goals.shape == (2, state.positions.shape[0], 3)  # Trousers: symmetry order 2
+    assert state.coverage_max > 0 and state.coverage_0 > 0
+    save_test_states(tmp_path / "states.npz", first)
+    loaded = load_test_states(tmp_path / "states.npz")[0]
+    np.testing.assert_array_equal(loaded.positions, state.positions)
+    np.testing.assert_array_equal(loaded.goals, state.goals)
+    assert loaded.garment().num_vertices == state.positions.shape[0]
+
+
+def test_flattening_states_that_are_too_flat_are_refused():
+    spec = TestStateSpec("Skirt", "flattening", count=1, resolution=0.03,
+                         params=EpisodeParams(**{**QUICK.__dict__, "max_coverage_ratio": 0.01, "max_attempts": 1}))
+    with pytest.raises(RuntimeError, match="C_0 / C_max < 0.01"):
+        generate_test_states(make_world(WorldConfig()), CAMERA, spec, FAST)
