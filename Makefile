@@ -32,7 +32,7 @@ $(STAMPS)/packages: $(PKG_METADATA) $(STAMPS)/interfaces
 	touch $@
 
 demo: setup
-	$(PY) tools/mesh_exchange_demo.py
+	$(PY) tools/sim_demo.py
 
 test: setup
 	$(PY) -m pytest

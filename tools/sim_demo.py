@@ -1,0 +1,152 @@
+"""Sim-in-the-loop demo: sim_node in its own process, driven over its real topics and service.
+
+Starts ``python -m medor_sim_bridge.sim_node`` with config/sim.yaml, resets an episode over
+/sim/reset, then sends ``--actions`` random pick-and-places (pick: a random visible vertex of the
+ground-truth /sim/cloth_state; place: the planner's random direction and distance, DESIGN.md
+section 9) on /medor/pick_place_goal, waits for each final /gripper/status, and writes a PNG strip
+of the depth frames received after each action, with the action drawn on the frame before it.
+Prints the coverage of the ground-truth mesh after each action.
+
+Usage: ``python tools/sim_demo.py [--category Shirt] [--seed 1] [--actions 4] [--out runs/demo]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+def spin_until(executor, condition, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while not condition() and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.05)
+    return bool(condition())
+
+
+def write_strip(path: Path, frames: list, actions: list, camera, titles: list[str]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(frames), figsize=(3.2 * len(frames), 3.4), squeeze=False)
+    for i, (ax, frame) in enumerate(zip(axes[0], frames)):
+        ax.imshow(frame.depth, cmap="viridis_r", vmin=0.5, vmax=0.65)
+        if i < len(actions):
+            pick_uv, place_uv = camera.project(np.stack([actions[i].pick, actions[i].place]))[0]
+            ax.annotate("", xy=place_uv, xytext=pick_uv, arrowprops=dict(arrowstyle="->", color="red", lw=1.5))
+            ax.plot(*pick_uv, "ro", markersize=4)
+        ax.set_title(titles[i], fontsize=8)
+        ax.axis("off")
+    fig.suptitle("sim_node depth frames (red: the next pick-and-place)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--category", default="Shirt")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--actions", type=int, default=4)
+    parser.add_argument("--out", type=Path, default=REPO_ROOT / "runs" / "demo")
+    parser.add_argument("--timeout", type=float, default=180.0, help="seconds to wait for each step")
+    args = parser.parse_args(argv)
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
+    import rclpy
+    from medor_msgs.msg import ClothMesh as ClothMeshMsg
+    from medor_msgs.msg import ExecutionStatus as ExecutionStatusMsg
+    from medor_msgs.msg import PickPlace
+    from medor_msgs.srv import ResetEpisode
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import CameraInfo, Image
+
+    from medor_core import codecs
+    from medor_core.camera import PinholeCamera
+    from medor_core.metrics import coverage
+    from medor_core.types import EpisodeRequest, PickPlaceAction
+
+    sim = subprocess.Popen([sys.executable, "-m", "medor_sim_bridge.sim_node", "--ros-args", "--params-file",
+                            str(REPO_ROOT / "config" / "sim.yaml"), "-p", f"category:={args.category}",
+                            "-p", "idle_publish_hz:=0.5"])
+    rclpy.init()
+    node = rclpy.create_node("medor_sim_demo")
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    images, infos, meshes, statuses = [], [], [], []
+    node.create_subscription(Image, "/camera/depth/image_raw", images.append, 10)
+    node.create_subscription(CameraInfo, "/camera/depth/camera_info", infos.append, 10)
+    node.create_subscription(ClothMeshMsg, "/sim/cloth_state", meshes.append, 10)
+    node.create_subscription(ExecutionStatusMsg, "/gripper/status",
+                             lambda msg: statuses.append(codecs.execution_status_from_msg(msg)), 10)
+    goals = node.create_publisher(PickPlace, "/medor/pick_place_goal", 10)
+    rng = np.random.default_rng(args.seed)
+    try:
+        reset = node.create_client(ResetEpisode, "/sim/reset")
+        if not reset.wait_for_service(timeout_sec=args.timeout):
+            raise RuntimeError("sim_node did not offer /sim/reset")
+        future = reset.call_async(codecs.episode_request_to_msg(
+            EpisodeRequest(category=args.category, seed=args.seed, initial_state_mode="random")))
+        if not spin_until(executor, future.done, args.timeout) or not future.result().success:
+            raise RuntimeError(f"reset failed: {future.result().message if future.done() else 'timed out'}")
+        print(f"demo: reset: {future.result().message}")
+
+        def fresh_observation():
+            for received in (images, infos, meshes):
+                received.clear()
+            if not spin_until(executor, lambda: images and infos and meshes, args.timeout):
+                raise RuntimeError("no frame from sim_node")
+            return (codecs.depth_from_image_msg(images[-1], infos[-1]), codecs.cloth_mesh_from_msg(meshes[-1]))
+
+        frame, mesh = fresh_observation()
+        camera = PinholeCamera(frame.intrinsics)
+        frames, actions = [frame], []
+        titles = [f"initial: coverage {coverage(mesh.positions):.4f} m²"]
+        print(f"demo: {titles[0]}")
+        for k in range(args.actions):
+            candidates = np.flatnonzero(mesh.visibility) if mesh.visibility.any() else np.arange(mesh.num_vertices)
+            pick = mesh.positions[rng.choice(candidates)]
+            direction = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(0.0, 0.5)])
+            place = pick + direction / np.linalg.norm(direction) * rng.uniform(0.05, 0.2)
+            place[:2] = np.clip(place[:2], -0.25, 0.25)
+            action = PickPlaceAction(pick=pick, place=place, goal_id=f"demo-{k}", method="random")
+            statuses.clear()
+            goals.publish(codecs.pick_place_to_msg(action))
+            if not spin_until(executor, lambda: any(s.goal_id == action.goal_id and s.is_final for s in statuses),
+                              args.timeout):
+                raise RuntimeError(f"no final status for {action.goal_id}")
+            final = [s for s in statuses if s.goal_id == action.goal_id and s.is_final][-1]
+            frame, mesh = fresh_observation()
+            actions.append(action)
+            frames.append(frame)
+            titles.append(f"after {k + 1}: {final.state.name.lower()}, coverage {coverage(mesh.positions):.4f} m²")
+            print(f"demo: action {k + 1}: {final.state.name.lower()} {final.reason}; "
+                  f"coverage {coverage(mesh.positions):.4f} m²")
+        args.out.mkdir(parents=True, exist_ok=True)
+        strip = args.out / "sim_demo.png"
+        write_strip(strip, frames, actions, camera, titles)
+        print(f"demo: wrote {strip}")
+        return 0
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+        sim.send_signal(signal.SIGINT)
+        try:
+            sim.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            sim.kill()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
