@@ -77,3 +77,14 @@ def test_flattening_states_that_are_too_flat_are_refused():
                          params=EpisodeParams(**{**QUICK.__dict__, "max_coverage_ratio": 0.01, "max_attempts": 1}))
     with pytest.raises(RuntimeError, match="C_0 / C_max < 0.01"):
         generate_test_states(make_world(WorldConfig()), CAMERA, spec, FAST)
+
+
+def test_test_state_cli_saves_a_loadable_set(tmp_path, capsys):
+    from medor_sim_bridge.episodes import main
+
+    out = tmp_path / "shirt.npz"
+    assert main(["--category", "Shirt", "--task", "canonicalization", "--count", "1", "--resolution", "0.035",
+                 "--out", str(out)]) == 0
+    states = load_test_states(out)
+    assert len(states) == 1 and states[0].category == "Shirt" and states[0].goals.shape[0] == 1
+    assert "1 Shirt canonicalization states" in capsys.readouterr().out

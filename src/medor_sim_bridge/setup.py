@@ -22,5 +22,6 @@ setup(
         "medor-garments = medor_sim_bridge.garments_cli:main",
         "sim_node = medor_sim_bridge.sim_node:main",
         "medor-collect = medor_sim_bridge.collect:main",
+        "medor-test-states = medor_sim_bridge.episodes:main",
     ]},
 )

@@ -191,28 +191,29 @@ class TestStateSpec:
     params: EpisodeParams = field(default_factory=EpisodeParams)
 
 
+def generate_test_state(world: ClothWorld, camera: PinholeCamera, spec: TestStateSpec, index: int,
+                        primitive: PrimitiveParams = PrimitiveParams()) -> TestState:
+    """Test state ``index`` of ``spec``: garment seed ``spec.seed * 100_000 + index``, deterministic."""
+    garment_seed = spec.seed * 100_000 + index
+    garment = make_garment(spec.category, garment_seed, spec.resolution)
+    world.load(garment)
+    goals = goal_set(world, garment, spec.params)
+    coverage_max = coverage(goals[0], EVAL_COVERAGE_RADIUS_M)
+    rng = np.random.default_rng([spec.seed, index])
+    for _ in range(spec.params.max_attempts):
+        positions = random_initial_state(world, garment, camera, rng, spec.params, primitive, goals[0])
+        coverage_0 = coverage(positions, EVAL_COVERAGE_RADIUS_M)
+        if spec.task != "flattening" or coverage_0 < spec.params.max_coverage_ratio * coverage_max:
+            return TestState(spec.category, garment_seed, spec.resolution, positions.astype(np.float32),
+                             float(coverage_0), float(coverage_max), goals)
+    raise RuntimeError(f"{spec.category} state {index}: no initial state with C_0 / C_max < "
+                       f"{spec.params.max_coverage_ratio} in {spec.params.max_attempts} attempts")
+
+
 def generate_test_states(world: ClothWorld, camera: PinholeCamera, spec: TestStateSpec,
                          primitive: PrimitiveParams = PrimitiveParams()) -> list[TestState]:
-    """``spec.count`` states; state i uses garment seed ``spec.seed * 100_000 + i`` (deterministic)."""
-    states = []
-    for index in range(spec.count):
-        garment_seed = spec.seed * 100_000 + index
-        garment = make_garment(spec.category, garment_seed, spec.resolution)
-        world.load(garment)
-        goals = goal_set(world, garment, spec.params)
-        coverage_max = coverage(goals[0], EVAL_COVERAGE_RADIUS_M)
-        rng = np.random.default_rng([spec.seed, index])
-        for _ in range(spec.params.max_attempts):
-            positions = random_initial_state(world, garment, camera, rng, spec.params, primitive, goals[0])
-            coverage_0 = coverage(positions, EVAL_COVERAGE_RADIUS_M)
-            if spec.task != "flattening" or coverage_0 < spec.params.max_coverage_ratio * coverage_max:
-                break
-        else:
-            raise RuntimeError(f"{spec.category} state {index}: no initial state with C_0 / C_max < "
-                               f"{spec.params.max_coverage_ratio} in {spec.params.max_attempts} attempts")
-        states.append(TestState(spec.category, garment_seed, spec.resolution, positions.astype(np.float32),
-                                float(coverage_0), float(coverage_max), goals))
-    return states
+    """The ``spec.count`` states of ``spec`` (see ``generate_test_state``)."""
+    return [generate_test_state(world, camera, spec, index, primitive) for index in range(spec.count)]
 
 
 def save_test_states(path: str | Path, states: list[TestState]) -> None:
@@ -236,3 +237,32 @@ def load_test_states(path: str | Path) -> list[TestState]:
         meta = json.loads(str(data["meta"]))
         return [TestState(m["category"], m["garment_seed"], m["resolution"], data[f"positions_{i}"],
                           m["coverage_0"], m["coverage_max"], data[f"goals_{i}"]) for i, m in enumerate(meta)]
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``medor-test-states``: generate a seeded test-state set once and save it for every method."""
+    import argparse
+
+    from tqdm import tqdm
+
+    from medor_core.types import CATEGORIES, TASKS
+    from medor_sim_bridge.world import WorldConfig, make_world
+
+    parser = argparse.ArgumentParser(description=main.__doc__.strip("`").split(": ", 1)[1])
+    parser.add_argument("--category", required=True, choices=CATEGORIES)
+    parser.add_argument("--task", default="flattening", choices=TASKS)
+    parser.add_argument("--count", type=int, default=40)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--resolution", type=float, default=DEFAULT_RESOLUTION_M)
+    parser.add_argument("--backend", default="mujoco", choices=("mujoco", "pybullet"))
+    parser.add_argument("--out", required=True, help=".npz file (written atomically)")
+    args = parser.parse_args(argv)
+    world = make_world(WorldConfig(backend=args.backend))
+    camera = PinholeCamera.top_down()
+    spec = TestStateSpec(args.category, args.task, args.count, args.seed, args.resolution)
+    states = [generate_test_state(world, camera, spec, index) for index in tqdm(range(args.count), unit="state")]
+    save_test_states(args.out, states)
+    ratios = [s.coverage_0 / s.coverage_max for s in states]
+    print(f"medor-test-states: {len(states)} {args.category} {args.task} states in {args.out}, "
+          f"C_0 / C_max {np.mean(ratios):.2f} +- {np.std(ratios):.2f}")
+    return 0
