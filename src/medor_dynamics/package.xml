@@ -11,6 +11,7 @@
   <exec_depend>medor_msgs</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
+  <!-- torch has no rosdep key: pip install -r requirements-libs.in -->
 
   <test_depend>python3-pytest</test_depend>
 
