@@ -1,0 +1,221 @@
+"""GNN mesh dynamics: encode-process-decode over mesh and collision edges (paper Table 3, GNS/VCD).
+
+Nodes: the last ``history`` velocities (3 each), height above the table (1), picked one-hot (2).
+Edges: displacement sender - receiver (3), its norm (1), deviation from the rest length (1; 0 for
+collision edges), edge type one-hot (mesh, collision). Encoders and decoder are MLPs with
+``mlp_layers`` hidden layers of ``hidden`` units (paper: 3 x 128); the processor is
+``message_passing_steps`` (paper: 10) interaction blocks with residual node and edge updates and
+sum aggregation. The decoder predicts each node's acceleration; integration is semi-implicit Euler
+over ``dt`` = 0.05 s, and the picked node follows the picker kinematically (Algorithm 1).
+Input and output normalisation statistics are buffers of the model, so they travel in its
+checkpoint.
+
+Configs: ``full`` (the paper's sizes) and ``tiny`` (same code path, for CPU tests).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from medor_dynamics.graph import COLLISION_RADIUS_M, MeshGraph, collision_edges
+
+
+@dataclass(frozen=True)
+class GnnConfig:
+    hidden: int = 128
+    mlp_layers: int = 3
+    message_passing_steps: int = 10
+    history: int = 5  # velocities in the node input (VCD: 5)
+    collision_radius: float = COLLISION_RADIUS_M
+    dt: float = 0.05  # s per model step
+
+    @property
+    def node_features(self) -> int:
+        return 3 * self.history + 1 + 2
+
+    edge_features = 3 + 1 + 1 + 2
+
+
+CONFIGS = {
+    "full": GnnConfig(),
+    "tiny": GnnConfig(hidden=16, mlp_layers=1, message_passing_steps=2, history=2),
+}
+
+
+def mlp(inputs: int, hidden: int, outputs: int, layers: int, layer_norm: bool = True) -> nn.Sequential:
+    modules: list[nn.Module] = []
+    width = inputs
+    for _ in range(layers):
+        modules += [nn.Linear(width, hidden), nn.ReLU()]
+        width = hidden
+    modules.append(nn.Linear(width, outputs))
+    if layer_norm:
+        modules.append(nn.LayerNorm(outputs))
+    return nn.Sequential(*modules)
+
+
+class Normalizer(nn.Module):
+    """Feature-wise (x - mean) / std with statistics set from training data (``fit``)."""
+
+    def __init__(self, size: int):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(size))
+        self.register_buffer("std", torch.ones(size))
+
+    def fit(self, samples: torch.Tensor) -> None:
+        """samples: (M, size)."""
+        self.mean.copy_(samples.mean(dim=0))
+        self.std.copy_(samples.std(dim=0).clamp_min(1e-6))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean) / self.std
+
+    def inverse(self, y: torch.Tensor) -> torch.Tensor:
+        return y * self.std + self.mean
+
+
+class InteractionBlock(nn.Module):
+    def __init__(self, config: GnnConfig):
+        super().__init__()
+        h = config.hidden
+        self.edge_mlp = mlp(3 * h, h, h, config.mlp_layers)
+        self.node_mlp = mlp(2 * h, h, h, config.mlp_layers)
+
+    def forward(self, nodes, edges, senders, receivers):
+        edges = edges + self.edge_mlp(torch.cat([edges, nodes[senders], nodes[receivers]], dim=1))
+        aggregated = torch.zeros_like(nodes).index_add_(0, receivers, edges)
+        nodes = nodes + self.node_mlp(torch.cat([nodes, aggregated], dim=1))
+        return nodes, edges
+
+
+@dataclass(frozen=True, eq=False)
+class GraphInputs:
+    """Features of one batch: nodes (K N, node_features), edges (E, edge_features), senders and
+    receivers (E,) into the K N nodes."""
+
+    nodes: torch.Tensor
+    edges: torch.Tensor
+    senders: torch.Tensor
+    receivers: torch.Tensor
+
+
+class GnnDynamics(nn.Module):
+    def __init__(self, config: GnnConfig = CONFIGS["full"]):
+        super().__init__()
+        self.config = config
+        h = config.hidden
+        self.node_encoder = mlp(config.node_features, h, h, config.mlp_layers)
+        self.edge_encoder = mlp(config.edge_features, h, h, config.mlp_layers)
+        self.processor = nn.ModuleList(InteractionBlock(config) for _ in range(config.message_passing_steps))
+        self.decoder = mlp(h, h, 3, config.mlp_layers, layer_norm=False)
+        self.node_normalizer = Normalizer(config.node_features)
+        self.edge_normalizer = Normalizer(config.edge_features)
+        self.output_normalizer = Normalizer(3)
+
+    # -- the rollout-engine interface (see rollout.py) -------------------------------------------
+    @property
+    def history_length(self) -> int:
+        return self.config.history
+
+    @property
+    def dt(self) -> float:
+        return self.config.dt
+
+    def prepare(self, graph: MeshGraph, faces: np.ndarray, rest_positions: np.ndarray, k: int,
+                device: torch.device, dtype: torch.dtype) -> dict:
+        senders, receivers, rest = graph.batched(k)
+        return {"senders": senders.to(device), "receivers": receivers.to(device), "rest": rest.to(device),
+                "neighbours": graph.neighbours.to(device), "dtype": dtype}
+
+    def step(self, history: torch.Tensor, picked: torch.Tensor, picker: torch.Tensor | None,
+             constants: dict) -> torch.Tensor:
+        """history: (K, H + 1, N, 3) positions, newest last; picked: (K,); picker: (K, 3) or None.
+        Returns (K, N, 3) positions one model step later."""
+        k, _, n, _ = history.shape
+        inputs = self.features(history, picked if picker is not None else None, constants)
+        with torch.autocast(history.device.type, dtype=torch.bfloat16,
+                            enabled=constants.get("dtype") == torch.bfloat16):
+            normalized = self(inputs)
+        acceleration = self.output_normalizer.inverse(normalized.float()).reshape(k, n, 3).to(history.dtype)
+        velocity = (history[:, -1] - history[:, -2]) / self.dt + acceleration * self.dt
+        positions = history[:, -1] + velocity * self.dt
+        if picker is not None:
+            positions[torch.arange(k, device=positions.device), picked] = picker.to(positions.dtype)
+        return positions
+
+    # -- features and network --------------------------------------------------------------------
+    def features(self, history: torch.Tensor, picked: torch.Tensor | None, constants: dict) -> GraphInputs:
+        """Raw (unnormalised) node and edge features of a (K, H + 1, N, 3) position history."""
+        k, steps, n, _ = history.shape
+        history = history.float()
+        velocities = (history[:, 1:] - history[:, :-1]) / self.dt  # (K, H, N, 3)
+        velocities = velocities[:, -self.config.history:]
+        if velocities.shape[1] < self.config.history:  # pad a short history with rest
+            pad = velocities.new_zeros(k, self.config.history - velocities.shape[1], n, 3)
+            velocities = torch.cat([pad, velocities], dim=1)
+        current = history[:, -1]
+        is_picked = torch.zeros(k, n, device=history.device)
+        if picked is not None:
+            is_picked[torch.arange(k, device=history.device), picked] = 1.0
+        nodes = torch.cat([velocities.permute(0, 2, 1, 3).reshape(k, n, -1), current[..., 2:3],
+                           is_picked[..., None], 1.0 - is_picked[..., None]], dim=-1).reshape(k * n, -1)
+        flat = current.reshape(k * n, 3)
+        mesh_s, mesh_r = constants["senders"], constants["receivers"]
+        coll_s, coll_r = collision_edges(current, constants["neighbours"], self.config.collision_radius)
+        senders, receivers = torch.cat([mesh_s, coll_s]), torch.cat([mesh_r, coll_r])
+        displacement = flat[senders] - flat[receivers]
+        norm = displacement.norm(dim=1, keepdim=True)
+        deviation = torch.zeros_like(norm)
+        deviation[:len(mesh_s)] = norm[:len(mesh_s)] - constants["rest"].float()[:, None]
+        edge_type = torch.zeros(len(senders), 2, device=history.device)
+        edge_type[:len(mesh_s), 0] = 1.0
+        edge_type[len(mesh_s):, 1] = 1.0
+        edges = torch.cat([displacement, norm, deviation, edge_type], dim=1)
+        return GraphInputs(nodes=nodes, edges=edges, senders=senders, receivers=receivers)
+
+    def forward(self, inputs: GraphInputs) -> torch.Tensor:
+        """Normalised acceleration (K N, 3) of a batch of raw features."""
+        nodes = self.node_encoder(self.node_normalizer(inputs.nodes))
+        edges = self.edge_encoder(self.edge_normalizer(inputs.edges))
+        for block in self.processor:
+            nodes, edges = block(nodes, edges, inputs.senders, inputs.receivers)
+        return self.decoder(nodes)
+
+
+def save_checkpoint(path, model: GnnDynamics, extra: dict | None = None) -> None:
+    """Atomically write the weights, normalisation statistics and config (plain tensors and numbers)."""
+    import os
+
+    payload = {"config": asdict(model.config), "state_dict": model.state_dict(), **(extra or {})}
+    tmp = f"{path}.tmp"
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path, device: str = "cpu") -> GnnDynamics:
+    """Load with ``weights_only=True``; a bad file or field fails with the file named."""
+    import pickle
+
+    try:
+        payload = torch.load(path, map_location=device, weights_only=True)
+    except (OSError, RuntimeError, ValueError, EOFError, pickle.UnpicklingError) as error:
+        raise ValueError(f"{path}: cannot load the GNN checkpoint: {str(error).splitlines()[0]}") from None
+    if not isinstance(payload, dict):
+        raise ValueError(f"{path}: a checkpoint is a dict with 'config' and 'state_dict', got {type(payload).__name__}")
+    for field in ("config", "state_dict"):
+        if field not in payload:
+            raise ValueError(f"{path}: checkpoint has no '{field}' field")
+    try:
+        config = GnnConfig(**payload["config"])
+    except TypeError as error:
+        raise ValueError(f"{path}: field 'config' is invalid: {error}") from None
+    model = GnnDynamics(config)
+    try:
+        model.load_state_dict(payload["state_dict"])
+    except RuntimeError as error:
+        raise ValueError(f"{path}: field 'state_dict' does not match config {config}: {error}") from None
+    return model.to(device).eval()

@@ -1,0 +1,107 @@
+"""GNN dynamics: shapes, gradients, kinematic picking, checkpoints; batched rollouts with it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from medor_core.types import ClothMesh, RolloutRequest
+from medor_dynamics.gnn import CONFIGS, GnnDynamics, load_checkpoint, save_checkpoint
+from medor_dynamics.graph import mesh_graph
+from medor_dynamics.rollout import RolloutConfig, predict, rollout
+from medor_sim_bridge.garments import downsample, make_garment
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def mesh() -> ClothMesh:
+    planning = downsample(make_garment("Skirt", 0, 0.025))
+    flat = planning.rest_positions * [1.0, 0.1, 1.0]  # squashed: some collision edges
+    return ClothMesh(positions=flat, faces=planning.faces, rest_positions=planning.rest_positions)
+
+
+def batch_inputs(model, mesh, k=3):
+    graph = mesh_graph(mesh.faces, mesh.rest_positions)
+    constants = model.prepare(graph, mesh.faces, mesh.rest_positions, k, torch.device("cpu"), torch.float32)
+    history = torch.as_tensor(mesh.positions, dtype=torch.float32)[None, None].repeat(k, model.history_length + 1, 1, 1)
+    history = history + torch.randn_like(history) * 0.001
+    return graph, constants, history
+
+
+def test_forward_gives_one_acceleration_per_node_and_gradients_flow(mesh):
+    model = GnnDynamics(CONFIGS["tiny"])
+    _, constants, history = batch_inputs(model, mesh)
+    inputs = model.features(history, torch.tensor([0, 1, 2]), constants)
+    assert inputs.nodes.shape == (3 * mesh.num_vertices, CONFIGS["tiny"].node_features)
+    assert inputs.edges.shape[1] == 7 and (inputs.edges[:, 5:].sum(dim=1) == 1).all()
+    assert (inputs.edges[:, 6] == 1).any(), "the squashed skirt has collision edges"
+    output = model(inputs)
+    assert output.shape == (3 * mesh.num_vertices, 3)
+    output.square().mean().backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters() if p.requires_grad)
+
+
+def test_edges_never_join_two_candidates(mesh):
+    model = GnnDynamics(CONFIGS["tiny"])
+    _, constants, history = batch_inputs(model, mesh, k=4)
+    inputs = model.features(history, None, constants)
+    n = mesh.num_vertices
+    assert torch.equal(inputs.senders // n, inputs.receivers // n)
+
+
+def test_the_picked_node_follows_the_picker(mesh):
+    model = GnnDynamics(CONFIGS["tiny"])
+    _, constants, history = batch_inputs(model, mesh, k=2)
+    picker = torch.tensor([[0.1, 0.0, 0.05], [0.0, 0.1, 0.02]])
+    with torch.no_grad():
+        new = model.step(history, torch.tensor([4, 9]), picker, constants)
+    assert new.shape == history[:, -1].shape
+    torch.testing.assert_close(new[0, 4], picker[0])
+    torch.testing.assert_close(new[1, 9], picker[1])
+
+
+def test_full_config_is_the_papers():
+    config = CONFIGS["full"]
+    assert (config.hidden, config.mlp_layers, config.message_passing_steps, config.history) == (128, 3, 10, 5)
+    assert config.collision_radius == pytest.approx(0.036) and config.dt == pytest.approx(0.05)
+
+
+def test_checkpoint_round_trip_with_weights_only(tmp_path, mesh):
+    model = GnnDynamics(CONFIGS["tiny"])
+    model.output_normalizer.std.fill_(2.5)
+    save_checkpoint(tmp_path / "model.pt", model, {"epoch": 3})
+    loaded = load_checkpoint(tmp_path / "model.pt")
+    for (name, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
+        assert torch.equal(a, b), name
+    assert loaded.config == model.config
+
+
+def test_a_broken_checkpoint_names_the_file_and_field(tmp_path):
+    path = tmp_path / "bad.pt"
+    torch.save({"config": {"hidden": 16}}, path)
+    with pytest.raises(ValueError, match=r"bad.pt: checkpoint has no 'state_dict' field"):
+        load_checkpoint(path)
+    (tmp_path / "garbage.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="garbage.pt: cannot load"):
+        load_checkpoint(tmp_path / "garbage.pt")
+
+
+def test_rollout_returns_one_final_mesh_per_candidate_in_chunks(mesh):
+    model = GnnDynamics(CONFIGS["tiny"]).eval()
+    rng = np.random.default_rng(0)
+    picks = mesh.positions[rng.integers(0, mesh.num_vertices, 5)]
+    places = picks + [0.05, 0.0, 0.03]
+    whole = rollout(model, mesh, picks, places, config=RolloutConfig(pull_steps=3, settle_steps=2))
+    chunked = rollout(model, mesh, picks, places, config=RolloutConfig(pull_steps=3, settle_steps=2, chunk_size=2))
+    assert whole.shape == (5, mesh.num_vertices, 3) and np.isfinite(whole).all()
+    np.testing.assert_allclose(whole, chunked, atol=1e-5)
+
+
+def test_predict_serves_a_request_with_default_steps(mesh):
+    model = GnnDynamics(CONFIGS["tiny"]).eval()
+    request = RolloutRequest(mesh=mesh, picks=mesh.positions[:2], places=mesh.positions[:2] + 0.02,
+                             pick_vertices=np.array([0, 1]), num_pull_steps=2, num_settle_steps=1)
+    result = predict(model, request)
+    assert result.final_positions.shape == (2, mesh.num_vertices, 3) and result.compute_time_s > 0
