@@ -18,5 +18,7 @@ setup(
     maintainer_email="medor-dev@example.com",
     description="Mesh dynamics for cloth: graph building, GNN and XPBD models, batched rollouts, dynamics_node.",
     license="Apache-2.0",
-    entry_points={"console_scripts": []},
+    entry_points={"console_scripts": [
+        "medor-train-dynamics = medor_dynamics.train:main",
+    ]},
 )

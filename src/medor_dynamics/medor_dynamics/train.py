@@ -1,0 +1,277 @@
+"""``medor-train-dynamics``: train the GNN dynamics on ``medor-collect`` data (planning-mesh motion).
+
+A sample is one model step of one recorded action: the planning-mesh positions every 0.05 s
+(``Trajectory.action_planning_positions``), the ``history`` positions before step t (padded with
+the first, resting frame), the picked planning vertex and the picker position (NaN once
+released). The loss is the MSE of the normalised one-step acceleration over the free nodes, with
+Gaussian noise of ``noise_std`` metres on the input positions (GNS) and the target taken from the
+noisy current position. A batch holds ``batch_size`` samples of one trajectory (one mesh, so one
+disjoint graph). Adam (paper: lr 1e-4, batch 16), ReduceLROnPlateau on the validation error
+(VCD: factor 0.8, patience 3).
+
+Validation (every epoch): roll each held-out action forward with the rollout engine from its first
+frame and report the mean vertex error of the final frame against the simulator, beside the "no
+motion" baseline. The normalisation statistics are fitted on the training set before the first
+epoch and saved in the checkpoint. ``checkpoint.pt`` (weights, optimiser, epoch, losses) is
+written atomically after every epoch; a restart resumes from it. With ``torchrun --nproc_per_node
+N`` each process trains on every N-th batch, data parallel as DDP does it (torch.distributed, gloo:
+parameters broadcast from rank 0, gradients all-reduced and averaged every step); rank 0 writes.
+Outputs in ``--out``: checkpoint.pt, model.pt (weights only), metrics.json, loss.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from medor_core.types import ClothMesh
+from medor_dynamics.gnn import CONFIGS, GnnDynamics, save_checkpoint
+from medor_dynamics.graph import mesh_graph
+from medor_dynamics.rollout import RolloutConfig, rollout
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    model: str = "full"
+    epochs: int = 120
+    batch_size: int = 16
+    learning_rate: float = 1e-4
+    noise_std: float = 3e-4  # m on the input positions
+    validation_fraction: float = 0.1
+    seed: int = 0
+    max_normalizer_batches: int = 200
+
+
+@dataclass(frozen=True, eq=False)
+class ActionRecord:
+    """One recorded action of a trajectory: positions (S, M, 3), picker (S, 3), picked vertex."""
+
+    positions: np.ndarray
+    picker: np.ndarray
+    picked: int
+
+
+@dataclass(frozen=True, eq=False)
+class MeshRecord:
+    """A trajectory's planning mesh and its actions."""
+
+    faces: np.ndarray
+    rest: np.ndarray
+    actions: list[ActionRecord]
+
+
+def load_records(directory: str | Path) -> list[MeshRecord]:
+    from medor_sim_bridge.collect import read_dataset  # data format only: the trainer reads shards
+
+    records = []
+    for t in read_dataset(directory):
+        actions = [ActionRecord(t.action_planning_positions[a].astype(np.float32), t.action_picker[a],
+                                int(t.picked_planning_vertex[a])) for a in range(len(t.picks))]
+        records.append(MeshRecord(t.planning_faces, t.planning_rest.astype(np.float64), actions))
+    if not records:
+        raise ValueError(f"{directory}: no trajectories")
+    return records
+
+
+def sample_batch(record: MeshRecord, history: int, size: int, rng: np.random.Generator):
+    """(B, H + 1, M, 3) history, (B, M, 3) next positions, (B,) picked, (B, 3) picker (NaN: released)."""
+    histories, targets, picked, picker = [], [], [], []
+    for _ in range(size):
+        action = record.actions[rng.integers(len(record.actions))]
+        steps = len(action.positions)
+        t = int(rng.integers(0, steps - 1))  # predict t + 1 from ..., t
+        index = np.clip(np.arange(t - history, t + 1), 0, None)
+        histories.append(action.positions[index])
+        targets.append(action.positions[t + 1])
+        picked.append(action.picked)
+        picker.append(action.picker[t + 1])
+    return (torch.from_numpy(np.stack(histories)), torch.from_numpy(np.stack(targets)),
+            torch.tensor(picked), torch.from_numpy(np.stack(picker)))
+
+
+def batch_loss(model: GnnDynamics, record: MeshRecord, graph, batch, noise_std: float, generator) -> torch.Tensor:
+    history, target, picked, picker = batch
+    k = history.shape[0]
+    noisy = history + torch.randn(history.shape, generator=generator) * noise_std
+    constants = model.prepare(graph, record.faces, record.rest, k, torch.device("cpu"), torch.float32)
+    holding = torch.isfinite(picker[:, 0])
+    inputs = model.features(noisy, picked, constants) if holding.all() else _features_mixed(model, noisy, picked,
+                                                                                          holding, constants)
+    dt = model.dt
+    acceleration = (target - 2 * noisy[:, -1] + noisy[:, -2]) / dt**2
+    predicted = model(inputs).reshape(k, -1, 3)
+    expected = model.output_normalizer(acceleration)
+    free = torch.ones(predicted.shape[:2], dtype=torch.bool)
+    free[torch.arange(k)[holding], picked[holding]] = False
+    return ((predicted - expected) ** 2)[free].mean()
+
+
+def _features_mixed(model, history, picked, holding, constants):
+    """Features when some samples hold the cloth and others have released it."""
+    inputs = model.features(history, picked, constants)
+    n = history.shape[2]
+    released = torch.nonzero(~holding).flatten()
+    rows = released * n + picked[released]
+    inputs.nodes[rows, -2] = 0.0  # not picked
+    inputs.nodes[rows, -1] = 1.0
+    return inputs
+
+
+def fit_normalizers(model: GnnDynamics, records, graphs, config: TrainConfig, rng) -> None:
+    nodes, edges, outputs = [], [], []
+    for _ in range(min(config.max_normalizer_batches, 20 * len(records))):
+        r = int(rng.integers(len(records)))
+        history, target, picked, _ = sample_batch(records[r], model.history_length, config.batch_size, rng)
+        constants = model.prepare(graphs[r], records[r].faces, records[r].rest, len(history), torch.device("cpu"),
+                                  torch.float32)
+        inputs = model.features(history, picked, constants)
+        nodes.append(inputs.nodes)
+        edges.append(inputs.edges)
+        outputs.append(((target - 2 * history[:, -1] + history[:, -2]) / model.dt**2).reshape(-1, 3))
+    model.node_normalizer.fit(torch.cat(nodes))
+    model.edge_normalizer.fit(torch.cat(edges))
+    model.output_normalizer.fit(torch.cat(outputs))
+
+
+def validation_error(model: GnnDynamics, records: list[MeshRecord]) -> tuple[float, float]:
+    """Mean vertex error (m) of the final frame of each held-out action: model, and "no motion"."""
+    errors, still = [], []
+    model.eval()
+    for record in records:
+        for action in record.actions:
+            start, final = action.positions[0], action.positions[-1]
+            mesh = ClothMesh(positions=start, faces=record.faces, rest_positions=record.rest)
+            pull = int(np.flatnonzero(np.isfinite(action.picker[:, 0]))[-1])
+            predicted = rollout(model, mesh, start[[action.picked]], action.picker[pull][None],
+                                np.array([action.picked]),
+                                RolloutConfig(pull_steps=pull, settle_steps=len(action.positions) - 1 - pull))[0]
+            errors.append(np.linalg.norm(predicted - final, axis=1).mean())
+            still.append(np.linalg.norm(start - final, axis=1).mean())
+    model.train()
+    return float(np.mean(errors)), float(np.mean(still))
+
+
+def plot_losses(path: Path, history: list[dict]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    epochs = [h["epoch"] for h in history]
+    fig, (left, right) = plt.subplots(1, 2, figsize=(9, 3.5))
+    left.semilogy(epochs, [h["train_loss"] for h in history], "o-")
+    left.set(xlabel="epoch", ylabel="one-step loss (normalised)", title="training")
+    right.plot(epochs, [1000 * h["val_error_m"] for h in history], "o-", label="GNN")
+    right.plot(epochs, [1000 * h["no_motion_error_m"] for h in history], "--", label="no motion")
+    right.set(xlabel="epoch", ylabel="final vertex error (mm)", title="validation rollouts")
+    right.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def train(data: str | Path, out: str | Path, config: TrainConfig, progress: bool = True) -> list[dict]:
+    """Train (or resume) into ``out``; returns the per-epoch metrics."""
+    distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
+    rank, world = 0, 1
+    if distributed:
+        torch.distributed.init_process_group("gloo")
+        rank, world = torch.distributed.get_rank(), torch.distributed.get_world_size()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    records = load_records(data)
+    split = max(1, int(round(len(records) * config.validation_fraction))) if len(records) > 1 else 0
+    validation, training = records[:split] or records, records[split:] or records
+    torch.manual_seed(config.seed)
+    model = GnnDynamics(CONFIGS[config.model])
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
+    scheduler = torch.optim.lr_scheduler.ReduceLROnPlateau(optimizer, factor=0.8, patience=3)
+    graphs = [mesh_graph(r.faces, r.rest) for r in training]
+    metrics: list[dict] = []
+    checkpoint_path = out / "checkpoint.pt"
+    if checkpoint_path.exists():
+        state = torch.load(checkpoint_path, weights_only=True)
+        model.load_state_dict(state["state_dict"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        metrics = json.loads(state["history"])
+    else:
+        fit_normalizers(model, training, graphs, config, np.random.default_rng(config.seed))
+    if distributed:  # data parallel as DDP does it: same start, gradients averaged every step
+        for tensor in model.state_dict().values():
+            torch.distributed.broadcast(tensor, 0)
+    batches_per_epoch = max(1, sum(len(r.actions) for r in training) * 16 // config.batch_size)
+    batches_per_epoch = world * -(-batches_per_epoch // world)  # every rank takes as many steps
+    for epoch in range(len(metrics), config.epochs):
+        rng = np.random.default_rng([config.seed, epoch])
+        generator = torch.Generator().manual_seed(config.seed * 1000 + epoch)
+        losses = []
+        bar = tqdm(range(batches_per_epoch), desc=f"epoch {epoch + 1}/{config.epochs}", disable=not progress or rank)
+        for b in bar:
+            r = int(rng.integers(len(training)))
+            batch = sample_batch(training[r], model.history_length, config.batch_size, rng)
+            if b % world != rank:
+                continue
+            loss = batch_loss(model, training[r], graphs[r], batch, config.noise_std, generator)
+            optimizer.zero_grad()
+            loss.backward()
+            if distributed:
+                for parameter in model.parameters():
+                    if parameter.grad is not None:
+                        torch.distributed.all_reduce(parameter.grad)
+                        parameter.grad /= world
+            optimizer.step()
+            losses.append(loss.item())
+            bar.set_postfix(loss=f"{np.mean(losses):.4f}")
+        val_error, still = validation_error(model, validation)
+        scheduler.step(val_error)
+        metrics.append({"epoch": epoch + 1, "train_loss": float(np.mean(losses)), "val_error_m": val_error,
+                        "no_motion_error_m": still, "lr": optimizer.param_groups[0]["lr"], "time": time.time()})
+        if rank == 0:
+            save_checkpoint(checkpoint_path, model, {"optimizer": optimizer.state_dict(),
+                                                     "scheduler": scheduler.state_dict(),
+                                                     "history": json.dumps(metrics)})
+            save_checkpoint(out / "model.pt", model)
+            tmp = out / ".metrics.json.tmp"
+            tmp.write_text(json.dumps({"config": config.__dict__, "epochs": metrics}, indent=1))
+            os.replace(tmp, out / "metrics.json")
+            plot_losses(out / "loss.png", metrics)
+            if progress:
+                print(f"epoch {epoch + 1}: train loss {metrics[-1]['train_loss']:.4f}, validation final-vertex "
+                      f"error {1000 * val_error:.1f} mm (no motion {1000 * still:.1f} mm)")
+    if distributed:
+        torch.distributed.destroy_process_group()
+    return metrics
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="Train the GNN dynamics (medor-train-dynamics).")
+    parser.add_argument("--data", required=True, help="a medor-collect dataset directory")
+    parser.add_argument("--out", required=True, help="run directory (resumed if it has a checkpoint)")
+    defaults = TrainConfig()
+    parser.add_argument("--model", default=defaults.model, choices=sorted(CONFIGS))
+    parser.add_argument("--epochs", type=int, default=defaults.epochs)
+    parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
+    parser.add_argument("--learning-rate", type=float, default=defaults.learning_rate)
+    parser.add_argument("--noise-std", type=float, default=defaults.noise_std)
+    parser.add_argument("--seed", type=int, default=defaults.seed)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per process")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    config = TrainConfig(model=args.model, epochs=args.epochs, batch_size=args.batch_size,
+                         learning_rate=args.learning_rate, noise_std=args.noise_std, seed=args.seed)
+    train(args.data, args.out, config)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
