@@ -9,7 +9,7 @@ any torch device and dtype.
 
 A model provides ``history_length`` (the positions it needs before the current ones), ``dt``,
 ``prepare(graph, faces, rest_positions, k, device, dtype)`` and ``step(history, picked, picker,
-constants)``; see ``gnn.GnnDynamics``.
+constants)``; see ``gnn.GnnDynamics`` and ``xpbd.XpbdModel``.
 """
 
 from __future__ import annotations
