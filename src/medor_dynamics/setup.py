@@ -20,5 +20,6 @@ setup(
     license="Apache-2.0",
     entry_points={"console_scripts": [
         "medor-train-dynamics = medor_dynamics.train:main",
+        "dynamics_node = medor_dynamics.dynamics_node:main",
     ]},
 )

@@ -1,0 +1,12 @@
+# dynamics_node parameters (python -m medor_dynamics.dynamics_node --ros-args --params-file config/dynamics.yaml).
+dynamics_node:
+  ros__parameters:
+    model: xpbd          # xpbd (no weights) | gnn
+    checkpoint: ""       # model.pt of medor-train-dynamics, for model gnn
+    device: cpu          # cpu | cuda
+    dtype: float32       # float32 | bfloat16 | float64
+    chunk_size: 512
+    pull_steps: 10       # reference code: 10 pull + 6 settle model steps of 0.05 s
+    settle_steps: 6
+    max_actions: 2048
+    torch_threads: 1

@@ -1,0 +1,88 @@
+"""dynamics_node in its own process: answers rollouts, refuses bad requests, fails fast on a bad checkpoint."""
+
+from __future__ import annotations
+
+import math
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from conftest import REPO_ROOT
+
+NODE = [sys.executable, "-m", "medor_dynamics.dynamics_node", "--ros-args", "--params-file",
+        str(REPO_ROOT / "config" / "dynamics.yaml")]
+
+
+@pytest.fixture
+def node_process():
+    process = subprocess.Popen(NODE + ["-p", "pull_steps:=3", "-p", "settle_steps:=2"],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    yield process
+    process.send_signal(signal.SIGINT)
+    try:
+        process.wait(timeout=15)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+
+
+def call(executor, client, request, timeout=60.0):
+    future = client.call_async(request)
+    deadline = time.monotonic() + timeout
+    while not future.done() and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.05)
+    assert future.done(), "no answer"
+    return future.result()
+
+
+def test_dynamics_node_answers_and_refuses_bad_requests(node_process, ros_context):
+    import rclpy
+    from medor_msgs.srv import PredictRollouts
+    from rclpy.executors import SingleThreadedExecutor
+
+    from medor_core import codecs
+    from medor_core.types import RolloutRequest
+    from test_xpbd import flat_sheet
+
+    node = rclpy.create_node("test_dynamics_node", context=ros_context)
+    executor = SingleThreadedExecutor(context=ros_context)
+    executor.add_node(node)
+    try:
+        client = node.create_client(PredictRollouts, "/medor/predict_rollouts")
+        assert client.wait_for_service(timeout_sec=60.0)
+        sheet = flat_sheet(6, 0.1)
+        request = RolloutRequest(mesh=sheet, picks=sheet.positions[[0, 5, 10]], places=sheet.positions[[0, 5, 10]] + 0.03)
+        result = codecs.rollout_result_from_response(call(executor, client, codecs.rollout_request_to_msg(request)))
+        assert result.final_positions.shape == (3, 36, 3) and np.isfinite(result.final_positions).all()
+
+        bad = []
+        empty = codecs.rollout_request_to_msg(request)
+        empty.num_actions = 0
+        bad.append((empty, "K = 0"))
+        short = codecs.rollout_request_to_msg(request)
+        short.picks = np.zeros(4, np.float32)
+        bad.append((short, "picks: expected 3 x 3"))
+        nan = codecs.rollout_request_to_msg(request)
+        nan.places = np.full(9, math.nan, np.float32)
+        bad.append((nan, "non-finite"))
+        faceless = codecs.rollout_request_to_msg(request)
+        faceless.mesh.faces = np.zeros(0, np.uint32)
+        bad.append((faceless, "no faces"))
+        for message, reason in bad:
+            response = call(executor, client, message)
+            assert not response.success and reason in response.error, response.error
+        assert node_process.poll() is None, "dynamics_node died on a bad request"
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+
+
+def test_a_missing_checkpoint_fails_at_start_up_naming_the_file(tmp_path):
+    missing = tmp_path / "nope.pt"
+    result = subprocess.run(NODE + ["-p", "model:=gnn", "-p", f"checkpoint:={missing}"], capture_output=True,
+                            text=True, timeout=60)
+    assert result.returncode == 2 and str(missing) in result.stderr
