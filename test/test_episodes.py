@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from medor_core.camera import PinholeCamera
+from medor_core.canonical import lying_pose
 from medor_core.topology import edge_lengths, unique_edges
 from medor_sim_bridge.episodes import (
     EpisodeParams,
@@ -13,7 +14,6 @@ from medor_sim_bridge.episodes import (
     generate_test_states,
     harris_corner_pixels,
     load_test_states,
-    lying_pose,
     random_initial_state,
     save_test_states,
 )

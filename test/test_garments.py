@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from medor_core.types import CATEGORIES, InvalidDataError
-from medor_sim_bridge.garments import SYMMETRY_ORDER, downsample, make_garment
+from medor_core.canonical import SYMMETRY_ORDER
+from medor_sim_bridge.garments import downsample, make_garment
 
 OPENINGS = {
     "Trousers": {"waist", "left_leg", "right_leg"},

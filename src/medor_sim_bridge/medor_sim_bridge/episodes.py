@@ -33,6 +33,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from medor_core.camera import PinholeCamera
+from medor_core.canonical import lying_pose, symmetry_yaws
 from medor_core.metrics import coverage
 from medor_sim_bridge.camera_render import render
 from medor_sim_bridge.garments import DEFAULT_RESOLUTION_M, Garment, make_garment
@@ -67,16 +68,6 @@ class EpisodeParams:
         return 2 * 0.65 * math.tan(math.radians(self.reference_fov_deg) / 2) / self.reference_image_size
 
 
-def lying_pose(rest_positions: np.ndarray, yaw: float = 0.0, height: float = 0.01) -> np.ndarray:
-    """(V, 3) canonical pose rotated by ``yaw`` about its vertical axis, then laid front up with its
-    top towards +y, centred on the table origin, lowest point ``height`` above the table."""
-    p = Rotation.from_euler("z", yaw).apply(np.asarray(rest_positions, np.float64))
-    laid = np.column_stack([-p[:, 0], p[:, 2], p[:, 1]])  # a proper rotation: x -> -x, z -> y, y -> z
-    laid[:, :2] -= (laid[:, :2].max(axis=0) + laid[:, :2].min(axis=0)) / 2
-    laid[:, 2] += height - laid[:, 2].min()
-    return laid
-
-
 def drop(world: ClothWorld, positions: np.ndarray, gravity_scale: float, seconds: float,
          control_dt: float = PrimitiveParams.control_dt) -> np.ndarray:
     """Release the cloth at ``positions`` under scaled gravity; returns the settled positions."""
@@ -98,9 +89,8 @@ def flattened_pose(world: ClothWorld, garment: Garment, params: EpisodeParams, y
 
 def goal_set(world: ClothWorld, garment: Garment, params: EpisodeParams) -> np.ndarray:
     """(order, V, 3) float32 canonical goals, one per symmetry rotation."""
-    order = garment.symmetry_order
-    return np.stack([flattened_pose(world, garment, params, 2 * math.pi * k / order, params.goal_gravity_scale)
-                     for k in range(order)]).astype(np.float32)
+    return np.stack([flattened_pose(world, garment, params, yaw, params.goal_gravity_scale)
+                     for yaw in symmetry_yaws(garment.category)]).astype(np.float32)
 
 
 def harris_corner_pixels(mask: np.ndarray) -> np.ndarray:

@@ -23,6 +23,7 @@ import numpy as np
 from matplotlib.path import Path as PolygonPath
 from scipy.spatial import Delaunay, cKDTree
 
+from medor_core.canonical import SYMMETRY_ORDER
 from medor_core.types import CATEGORIES, InvalidDataError
 
 #: Sim-mesh edge length, metres: 190-550 vertices (mean ~350), a pick-and-place in a few seconds.
@@ -40,8 +41,6 @@ PAPER_SIZE_STATS = {
 }
 # Paper Table 4: mean downsampled vertex counts, for comparison in --stats.
 PAPER_DOWNSAMPLED_VERTICES = {"Trousers": 278, "Shirt": 214, "Dress": 291, "Skirt": 190, "Jumpsuit": 215}
-# Paper Table 6: order of rotation symmetry about the vertical axis.
-SYMMETRY_ORDER = {"Trousers": 2, "Shirt": 1, "Dress": 2, "Skirt": 12, "Jumpsuit": 2}
 # Draws are clipped to mean +- this many standard deviations (and to the bounds below).
 _CLIP_SIGMAS = 2.0
 _SIZE_BOUNDS = {  # (min, max) per axis, so that every instance fits the 0.53 m workspace flat
