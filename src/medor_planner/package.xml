@@ -14,6 +14,7 @@
   <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
+  <!-- torch has no rosdep key: pip install -r requirements-libs.in -->
 
   <test_depend>python3-pytest</test_depend>
 

@@ -1,0 +1,83 @@
+"""Random-shooting planner (paper Algorithm 1): sample K actions + a no-op, roll them all forward
+with the dynamics model, score the predicted final meshes, take the best.
+
+``predict`` is any callable from a ``RolloutRequest`` to a ``RolloutResult``: the dynamics
+service (planner_node) or the rollout engine in-process. Canonicalization goals are built from
+the mesh's rest (canonical) pose: rotated by each symmetry yaw, laid front up and pressed flat onto
+the table (the reference code drops them in the dynamics model at 10 g; pressing flat is the limit
+of that drop, without its cost).
+"""
+
+from __future__ import annotations
+
+import uuid
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from medor_core.camera import PinholeCamera
+from medor_core.canonical import lying_pose, symmetry_yaws
+from medor_core.metrics import COVERAGE_RADIUS_M
+from medor_core.types import ClothMesh, InvalidDataError, PickPlaceAction, RolloutRequest, RolloutResult
+from medor_planner.rewards import batched_coverage, canonicalization_reward
+from medor_planner.sampler import Candidates, SamplerConfig, sample_actions
+
+GOAL_HEIGHT_M = 0.003  # pressed-flat goal vertices rest this high (half the cloth thickness)
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    task: str = "flattening"
+    sampler: SamplerConfig = field(default_factory=SamplerConfig)
+    coverage_radius: float = COVERAGE_RADIUS_M
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """The chosen action, its predicted final mesh (N, 3) and reward, and every candidate's reward (K,)."""
+
+    action: PickPlaceAction
+    predicted_final: np.ndarray
+    reward: float
+    rewards: np.ndarray
+    candidates: Candidates
+
+
+def canonical_goals(mesh: ClothMesh) -> np.ndarray:
+    """(order, N, 3) goal set from the mesh's rest pose and category (symmetry order, paper Table 6)."""
+    if mesh.rest_positions is None or not mesh.category:
+        raise InvalidDataError("canonicalization needs the mesh's rest_positions and category")
+    goals = np.stack([lying_pose(mesh.rest_positions, yaw) for yaw in symmetry_yaws(mesh.category)])
+    goals[..., 2] = GOAL_HEIGHT_M
+    return goals
+
+
+def score(final_positions: np.ndarray, task: str, mesh: ClothMesh, config: PlannerConfig) -> np.ndarray:
+    """(K,) rewards of (K, N, 3) predicted final meshes."""
+    if task == "flattening":
+        return batched_coverage(final_positions, config.coverage_radius)
+    if task == "canonicalization":
+        return canonicalization_reward(final_positions, canonical_goals(mesh))
+    raise InvalidDataError(f"task: {task!r} is not flattening or canonicalization")
+
+
+def best_plan(mesh: ClothMesh, candidates: Candidates, result: RolloutResult, config: PlannerConfig) -> Plan:
+    rewards = score(result.final_positions, config.task, mesh, config)
+    best = int(np.argmax(rewards))
+    action = PickPlaceAction(pick=candidates.picks[best], place=candidates.places[best], goal_id=uuid.uuid4().hex[:12],
+                             pick_vertex=int(candidates.pick_vertices[best]), predicted_reward=float(rewards[best]),
+                             method="medor", frame_id=mesh.frame_id)
+    return Plan(action=action, predicted_final=result.final_positions[best], reward=float(rewards[best]),
+                rewards=rewards, candidates=candidates)
+
+
+def rollout_request(mesh: ClothMesh, candidates: Candidates) -> RolloutRequest:
+    return RolloutRequest(mesh=mesh, picks=candidates.picks, places=candidates.places,
+                          pick_vertices=candidates.pick_vertices)
+
+
+def plan(mesh: ClothMesh, camera: PinholeCamera, predict: Callable[[RolloutRequest], RolloutResult],
+         rng: np.random.Generator, config: PlannerConfig = PlannerConfig()) -> Plan:
+    candidates = sample_actions(mesh, camera, rng, config.sampler)
+    return best_plan(mesh, candidates, predict(rollout_request(mesh, candidates)), config)

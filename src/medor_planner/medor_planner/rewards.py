@@ -1,0 +1,47 @@
+"""Rewards of predicted final meshes, batched over K candidates (DESIGN.md section 9).
+
+- flattening: the covered table area of the predicted vertices, each a disc of radius 0.01 m
+  (reference code). Rasterised for all K at once on a grid of ``radius / cells_per_radius`` cells
+  (torch, on a disc stencil); ``medor_core.metrics.coverage`` is the exact one-mesh version, which
+  this agrees with within ~2% at the default 4 cells per radius (tests).
+- canonicalization: minus the minimum over the goal set of the mean per-vertex distance.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from medor_core.metrics import COVERAGE_RADIUS_M
+
+
+def batched_coverage(positions: np.ndarray, radius: float = COVERAGE_RADIUS_M, cells_per_radius: int = 4,
+                     chunk: int = 32) -> np.ndarray:
+    """(K,) float64 covered area in m^2 of (K, N, 3) positions (x, y used), ``chunk`` meshes at a time."""
+    positions = np.asarray(positions)
+    if len(positions) > chunk:
+        return np.concatenate([batched_coverage(positions[i:i + chunk], radius, cells_per_radius, chunk)
+                               for i in range(0, len(positions), chunk)])
+    xy = torch.as_tensor(positions[..., :2], dtype=torch.float64)
+    k = xy.shape[0]
+    cell = radius / cells_per_radius
+    origin = xy.reshape(-1, 2).min(dim=0).values - radius - cell
+    size = torch.ceil((xy.reshape(-1, 2).max(dim=0).values + radius + cell - origin) / cell).long() + 1
+    reach = cells_per_radius + 1
+    offsets = torch.stack(torch.meshgrid(torch.arange(-reach, reach + 1), torch.arange(-reach, reach + 1),
+                                         indexing="ij"), dim=-1).reshape(-1, 2)
+    base = torch.floor((xy - origin) / cell).long()  # (K, N, 2)
+    cells = base[:, :, None, :] + offsets  # (K, N, S, 2)
+    centres = origin + (cells + 0.5) * cell
+    inside = ((centres - xy[:, :, None, :]) ** 2).sum(-1) <= radius * radius
+    candidate = torch.arange(k)[:, None, None].expand_as(inside)
+    flat = (candidate[inside] * size[0] + cells[..., 0][inside]) * size[1] + cells[..., 1][inside]
+    covered = torch.zeros(k * int(size[0]) * int(size[1]), dtype=torch.bool)
+    covered[flat] = True
+    return covered.reshape(k, -1).sum(dim=1).double().numpy() * cell * cell
+
+
+def canonicalization_reward(positions: np.ndarray, goals: np.ndarray) -> np.ndarray:
+    """(K,) minus min over the (G, N, 3) goals of the mean vertex distance of each (K, N, 3) mesh."""
+    distance = np.linalg.norm(np.asarray(positions)[:, None] - np.asarray(goals)[None], axis=-1).mean(axis=-1)
+    return -distance.min(axis=1)

@@ -1,0 +1,93 @@
+"""Planner: sampler statistics, rewards on hand-made meshes, choosing the best candidate."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from medor_core.camera import PinholeCamera
+from medor_core.metrics import coverage
+from medor_core.types import ClothMesh, RolloutResult
+from medor_dynamics.rollout import predict
+from medor_dynamics.xpbd import XpbdModel
+from medor_planner.planner import PlannerConfig, best_plan, canonical_goals, plan, score
+from medor_planner.rewards import batched_coverage
+from medor_planner.sampler import SamplerConfig, sample_actions
+from test_xpbd import flat_sheet
+
+torch.set_num_threads(1)
+CAMERA = PinholeCamera.top_down()
+
+
+def folded(sheet: ClothMesh) -> np.ndarray:
+    """The sheet folded in half along x = 0 (right half on top of the left)."""
+    p = sheet.positions.astype(np.float64).copy()
+    right = p[:, 0] > 0
+    p[right, 0] = -p[right, 0]
+    p[right, 2] += 0.006
+    return p
+
+
+def test_sampled_picks_are_visible_vertices_and_places_follow_the_reference_distribution():
+    sheet = flat_sheet(9, 0.16)
+    visibility = np.ones(sheet.num_vertices, bool)
+    visibility[::3] = False
+    mesh = ClothMesh(positions=sheet.positions, faces=sheet.faces, visibility=visibility)
+    candidates = sample_actions(mesh, CAMERA, np.random.default_rng(0), SamplerConfig(num_candidates=400))
+    assert len(candidates.picks) == 401 and candidates.has_noop
+    assert visibility[candidates.pick_vertices].all()
+    np.testing.assert_array_equal(candidates.picks, mesh.positions[candidates.pick_vertices])
+    moves = candidates.places[:-1] - candidates.picks[:-1]
+    distance = np.linalg.norm(moves, axis=1)
+    assert distance.min() >= 0.05 - 1e-9 and distance.max() <= 0.2 + 1e-9
+    assert (moves[:, 2] >= 0).all(), "the vertical component is never downwards"
+    assert np.array_equal(candidates.picks[-1], candidates.places[-1]), "the no-op"
+    assert len(np.unique(candidates.pick_vertices)) > 30, "picks spread over the cloth"
+    assert (moves[:, 0] > 0).mean() == pytest.approx(0.5, abs=0.1)
+
+
+def test_batched_coverage_agrees_with_the_exact_metric():
+    rng = np.random.default_rng(2)
+    meshes = rng.uniform(-0.1, 0.1, (6, 200, 3))
+    exact = np.array([coverage(m) for m in meshes])
+    np.testing.assert_allclose(batched_coverage(meshes), exact, rtol=0.02)
+    np.testing.assert_allclose(batched_coverage(meshes, chunk=4), batched_coverage(meshes), rtol=0.01)
+
+
+def test_flattening_reward_prefers_the_flat_sheet_to_the_folded_one():
+    sheet = flat_sheet(9, 0.16)
+    rewards = score(np.stack([folded(sheet), sheet.positions]), "flattening", sheet, PlannerConfig())
+    assert rewards[1] > 1.5 * rewards[0]
+
+
+def test_canonicalization_reward_is_highest_at_a_goal():
+    sheet = flat_sheet(7, 0.12)
+    mesh = ClothMesh(positions=sheet.positions, faces=sheet.faces, rest_positions=sheet.positions * [1, 0, 1]
+                     + [0, 0, 0.05], category="Trousers")
+    goals = canonical_goals(mesh)
+    assert goals.shape == (2, mesh.num_vertices, 3)
+    shifted = goals[1] + [0.05, 0.0, 0.0]
+    rewards = score(np.stack([shifted, goals[1], goals[0]]), "canonicalization", mesh, PlannerConfig(task="canonicalization"))
+    assert rewards[1] == pytest.approx(0.0, abs=1e-9) and rewards[2] == pytest.approx(0.0, abs=1e-9)
+    assert rewards[0] == pytest.approx(-0.05, abs=1e-6)
+
+
+def test_the_planner_picks_the_obviously_best_candidate():
+    sheet = flat_sheet(9, 0.16)
+    mesh = ClothMesh(positions=folded(sheet), faces=sheet.faces)
+    candidates = sample_actions(mesh, CAMERA, np.random.default_rng(1), SamplerConfig(num_candidates=4))
+    finals = np.stack([folded(sheet)] * 5)
+    finals[2] = sheet.positions  # only candidate 2 unfolds the sheet
+    chosen = best_plan(mesh, candidates, RolloutResult(finals), PlannerConfig())
+    assert chosen.action.pick_vertex == candidates.pick_vertices[2]
+    np.testing.assert_array_equal(chosen.action.pick, candidates.picks[2])
+    assert chosen.reward == pytest.approx(chosen.rewards.max()) and chosen.action.method == "medor"
+
+
+def test_planning_with_xpbd_unfolds_a_folded_sheet_in_prediction():
+    sheet = flat_sheet(9, 0.16)
+    mesh = ClothMesh(positions=folded(sheet), faces=sheet.faces, rest_positions=sheet.positions)
+    chosen = plan(mesh, CAMERA, lambda request: predict(XpbdModel(), request), np.random.default_rng(0),
+                  PlannerConfig(sampler=SamplerConfig(num_candidates=40)))
+    assert chosen.reward > coverage(mesh.positions) * 1.1
