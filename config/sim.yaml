@@ -6,7 +6,7 @@ sim_node:
     category: Shirt              # Trousers | Shirt | Dress | Skirt | Jumpsuit
     seed: 0
     task: flattening             # flattening | canonicalization
-    initial_state_mode: random   # random | drop | flat | test_set
+    initial_state_mode: random   # random | drop | flat | folded | test_set
     resolution: 0.018            # sim-mesh edge length, m
     image_width: 200
     image_height: 200

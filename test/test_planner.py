@@ -40,7 +40,7 @@ def test_sampled_picks_are_visible_vertices_and_places_follow_the_reference_dist
     np.testing.assert_array_equal(candidates.picks, mesh.positions[candidates.pick_vertices])
     moves = candidates.places[:-1] - candidates.picks[:-1]
     distance = np.linalg.norm(moves, axis=1)
-    assert distance.min() >= 0.05 - 1e-9 and distance.max() <= 0.2 + 1e-9
+    assert distance.min() >= 0.05 - 1e-9 and distance.max() <= 0.2 + 1e-9  # the sheet is far from the edges
     assert (moves[:, 2] >= 0).all(), "the vertical component is never downwards"
     assert np.array_equal(candidates.picks[-1], candidates.places[-1]), "the no-op"
     assert len(np.unique(candidates.pick_vertices)) > 30, "picks spread over the cloth"

@@ -18,5 +18,8 @@ setup(
     maintainer_email="medor-dev@example.com",
     description="Random-shooting pick-and-place planner over predicted mesh rollouts, rewards, evaluation harness, planner_node.",
     license="Apache-2.0",
-    entry_points={"console_scripts": []},
+    entry_points={"console_scripts": [
+        "planner_node = medor_planner.planner_node:main",
+        "medor-graph = medor_planner.graph_runner:main",
+    ]},
 )

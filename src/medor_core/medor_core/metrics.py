@@ -111,3 +111,13 @@ def normalized_improvement_canonicalization(distance_t: float, distance_0: float
     if not (distance_0 > 0 and math.isfinite(distance_0)):
         raise InvalidDataError(f"distance_0 must be positive and finite, got {distance_0}")
     return 1.0 - distance_t / distance_0
+
+
+def depth_coverage(depth: np.ndarray, intrinsics, table_depth: float, tolerance: float = 0.002) -> float:
+    """Table area in m^2 that the cloth hides from a top-down camera: the pixels of the (H, W)
+    depth image nearer than the table (``table_depth`` - ``tolerance``), each counted with its
+    footprint on the table plane. Independent of the mesh's resolution (unlike the disc raster)."""
+    depth = np.asarray(depth, dtype=np.float64)
+    cloth = np.isfinite(depth) & (depth < table_depth - tolerance)
+    footprint = (table_depth / intrinsics.fx) * (table_depth / intrinsics.fy)
+    return float(cloth.sum()) * footprint

@@ -18,7 +18,7 @@ CATEGORIES = ("Trousers", "Shirt", "Dress", "Skirt", "Jumpsuit")
 #: Tasks of the paper.
 TASKS = ("flattening", "canonicalization")
 #: Initial-state modes of an episode reset (see ``medor_msgs/srv/ResetEpisode``).
-INITIAL_STATE_MODES = ("random", "drop", "flat", "test_set")
+INITIAL_STATE_MODES = ("random", "drop", "flat", "test_set", "folded")
 #: Where a mesh came from (``medor_msgs/msg/ClothMesh`` SOURCE_* constants), or "".
 MESH_SOURCES = ("sim_ground_truth", "perception", "perception_raw")
 

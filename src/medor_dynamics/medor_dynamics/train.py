@@ -143,9 +143,12 @@ def fit_normalizers(model: GnnDynamics, records, graphs, config: TrainConfig, rn
 
 
 def validation_error(model: GnnDynamics, records: list[MeshRecord]) -> tuple[float, float]:
-    """Mean vertex error (m) of the final frame of each held-out action: model, and "no motion"."""
+    """Mean vertex error (m) of the final frame of each held-out action: model, and "no motion".
+    ``model`` is any rollout-engine model (GNN or XPBD)."""
     errors, still = [], []
-    model.eval()
+    training = getattr(model, "training", False)
+    if training:
+        model.eval()
     for record in records:
         for action in record.actions:
             start, final = action.positions[0], action.positions[-1]
@@ -156,7 +159,8 @@ def validation_error(model: GnnDynamics, records: list[MeshRecord]) -> tuple[flo
                                 RolloutConfig(pull_steps=pull, settle_steps=len(action.positions) - 1 - pull))[0]
             errors.append(np.linalg.norm(predicted - final, axis=1).mean())
             still.append(np.linalg.norm(start - final, axis=1).mean())
-    model.train()
+    if training:
+        model.train()
     return float(np.mean(errors)), float(np.mean(still))
 
 

@@ -5,7 +5,8 @@ Pick: a pixel drawn uniformly in the bounding box of the mesh's projection, expa
 720 px image, scaled to the camera's width), back-projected onto the plane at the mesh's mean
 visible height, and mapped to the nearest VISIBLE vertex. Place: a direction with x, y ~
 U(-0.5, 0.5) and vertical z ~ U(0, 0.5), normalised, times a distance ~ U[0.05, 0.2] m. A no-op
-(place = pick) is appended when ``include_noop``.
+(place = pick) is appended when ``include_noop``. Places are clipped into the workspace, which
+the executor would otherwise reject.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ class SamplerConfig:
     bbox_margin_px: float = 30.0
     margin_reference_width: int = 720
     distance_range: tuple[float, float] = (0.05, 0.2)  # m
+    workspace_half_extent: float = 0.25  # m: places are clipped into the table workspace (0.53 m)
 
 
 @dataclass(frozen=True, eq=False)
@@ -59,6 +61,7 @@ def sample_actions(mesh: ClothMesh, camera: PinholeCamera, rng: np.random.Genera
     direction /= np.linalg.norm(direction, axis=1, keepdims=True).clip(1e-9)
     picks = positions[nearest]
     places = picks + direction * rng.uniform(*config.distance_range, size=(k, 1))
+    places[:, :2] = np.clip(places[:, :2], -config.workspace_half_extent, config.workspace_half_extent)
     if config.include_noop:
         picks = np.vstack([picks, positions[candidates[0]]])
         places = np.vstack([places, positions[candidates[0]]])

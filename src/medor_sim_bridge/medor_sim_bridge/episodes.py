@@ -87,6 +87,18 @@ def flattened_pose(world: ClothWorld, garment: Garment, params: EpisodeParams, y
     return drop(world, lying_pose(garment.rest_positions, yaw), scale, params.flatten_settle_s)
 
 
+def folded_in_half(world: ClothWorld, flat: np.ndarray, settle_s: float = 0.3) -> np.ndarray:
+    """The flat pose folded about x = its centre: the right half laid over the left, then settled."""
+    folded = np.asarray(flat, np.float64).copy()
+    centre = (folded[:, 0].max() + folded[:, 0].min()) / 2
+    right = folded[:, 0] > centre
+    folded[right, 0] = 2 * centre - folded[right, 0]
+    folded[right, 2] += 0.008
+    world.set_positions(folded)
+    world.settle(settle_s)
+    return world.positions()
+
+
 def goal_set(world: ClothWorld, garment: Garment, params: EpisodeParams) -> np.ndarray:
     """(order, V, 3) float32 canonical goals, one per symmetry rotation."""
     return np.stack([flattened_pose(world, garment, params, yaw, params.goal_gravity_scale)

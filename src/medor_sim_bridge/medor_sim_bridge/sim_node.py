@@ -12,6 +12,7 @@ Run: ``python -m medor_sim_bridge.sim_node --ros-args --params-file config/sim.y
 
 from __future__ import annotations
 
+import dataclasses
 import queue
 import threading
 import uuid
@@ -36,7 +37,7 @@ _PARAMETERS = {  # name: (default, description)
     "category": (SimConfig.category, "garment category of the first episode and of resets that name none"),
     "seed": (SimConfig.seed, "seed of the first episode"),
     "task": (SimConfig.task, "flattening or canonicalization"),
-    "initial_state_mode": (SimConfig.initial_state_mode, "random, drop, flat or test_set"),
+    "initial_state_mode": (SimConfig.initial_state_mode, "random, drop, flat, folded or test_set"),
     "resolution": (SimConfig.resolution, "sim-mesh edge length, m"),
     "image_width": (SimConfig.image_width, "depth image width, px"),
     "image_height": (SimConfig.image_height, "depth image height, px"),
@@ -123,13 +124,9 @@ class SimNode(Node):
         if self.busy.is_set():
             self.report(goal_id, ExecutionState.REJECTED, "busy: another goal is executing")
             return
-        try:
-            self.busy.set()
-            self.goals.put_nowait(PickPlaceAction(**{**action.__dict__, "goal_id": goal_id}))
-        except queue.Full:
-            self.report(goal_id, ExecutionState.REJECTED, "busy: another goal is queued")
-            return
-        self.report(goal_id, ExecutionState.ACCEPTED)
+        self.busy.set()
+        self.report(goal_id, ExecutionState.ACCEPTED)  # before the worker can report executing
+        self.goals.put_nowait(dataclasses.replace(action, goal_id=goal_id))  # empty: busy was clear
 
     def run_goals(self) -> None:
         while rclpy.ok():

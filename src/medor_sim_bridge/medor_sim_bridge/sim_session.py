@@ -13,6 +13,7 @@ the camera. A goal whose pick or place lies outside the 0.53 m workspace, below 
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from dataclasses import dataclass, field
 
@@ -24,6 +25,7 @@ from medor_sim_bridge.camera_render import render, visible_vertices
 from medor_sim_bridge.episodes import (
     EpisodeParams,
     flattened_pose,
+    folded_in_half,
     load_test_states,
     random_initial_state,
 )
@@ -112,9 +114,11 @@ class SimSession:
                     params = self.config.episode
                     if mode == "flat":
                         self.world.set_positions(flattened_pose(self.world, garment, params))
+                    elif mode == "folded":
+                        folded_in_half(self.world, flattened_pose(self.world, garment, params))
                     else:
                         if mode == "drop":
-                            params = EpisodeParams(**{**params.__dict__, "flat_probability": 0.0})
+                            params = dataclasses.replace(params, flat_probability=0.0)
                         random_initial_state(self.world, garment, self.camera, rng, params, self.config.primitive)
             except SimulationDivergedError as error:
                 return EpisodeResult(False, f"the initial state diverged: {error}")
@@ -164,9 +168,8 @@ class SimSession:
         with self.lock:
             params = self.config.primitive
             if action.num_move_steps or action.num_settle_steps:
-                params = PrimitiveParams(**{**params.__dict__,
-                                            "move_steps": action.num_move_steps or params.move_steps,
-                                            "settle_steps": action.num_settle_steps or params.settle_steps})
+                params = dataclasses.replace(params, move_steps=action.num_move_steps or params.move_steps,
+                                             settle_steps=action.num_settle_steps or params.settle_steps)
             before = self.world.positions()
             try:
                 return self.world.pick_and_place(action.pick, action.place, params)
