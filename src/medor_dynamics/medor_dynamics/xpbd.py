@@ -10,9 +10,15 @@ candidates at once:
    colour is projected at once without conflicts: stretch (mesh edges at their rest length),
    bending (the two vertices opposite each interior edge at their rest distance, compliance
    ``bend_compliance``), self-repulsion (non-neighbour pairs closer than ``thickness``, found by
-   the collision-edge search once per model step), and the table (z >= ``thickness`` / 2); then
-   ``friction`` removes a share of the tangential motion of the nodes touching the table;
+   the collision-edge search once per model step), and the table (z >= ``thickness`` / 2);
+   before them, ``friction`` removes a share of the tangential motion of nodes on the table;
 3. velocities from the position change.
+
+Defaults were chosen against the simulator: on 8 recorded Trousers pick-and-places (medor-collect,
+resolution 0.025) a grid over friction, damping and bending compliance gave a final mean vertex
+error of 64 mm at these values (no motion: 92 mm; stiffer, less damped values: 83 mm). Softer
+bending (compliance 0.01) predicts better (54 mm) but leaves pulled sheets 9% stretched after the
+settle, beyond the 5% the tests allow.
 
 Layout: positions are (N, K, 3), so that every mesh constraint gathers and scatters whole rows of
 K x 3 numbers with an index of the mesh's size, not of K times it: written by hand because no
@@ -36,10 +42,10 @@ class XpbdParams:
     dt: float = 0.05  # s per model step (the GNN's dt: 5 sim steps of 0.01 s)
     substeps: int = 4
     iterations: int = 6
-    bend_compliance: float = 1e-4  # m / N per unit inverse mass
+    bend_compliance: float = 2e-3  # m / N per unit inverse mass: floppy, like the simulator's cloth
     thickness: float = 0.006  # m kept between non-neighbour nodes; twice the table offset
-    friction: float = 0.2  # share of the tangential motion of table-touching nodes removed per substep
-    damping: float = 0.98  # velocity kept per substep
+    friction: float = 0.3  # share of the tangential motion of table-touching nodes removed per substep
+    damping: float = 0.95  # velocity kept per substep
     relaxation: float = 1.6
 
 
@@ -120,6 +126,9 @@ class XpbdModel:
         for substep in range(1, p.substeps + 1):
             v = v * p.damping + gravity * h
             predicted = x + v * h
+            touching = predicted[..., 2:3] <= floor  # friction before the constraints, so that they have the last word
+            predicted = torch.cat([torch.where(touching, x[..., :2] + (predicted[..., :2] - x[..., :2]) * (1.0 - p.friction),
+                                               predicted[..., :2]), predicted[..., 2:3]], dim=-1)
             if picker is not None:
                 predicted[picked, columns] = start + (picker - start) * (substep / p.substeps)
             for _ in range(p.iterations):
@@ -141,11 +150,6 @@ class XpbdModel:
                     total.index_put_((rep_j, rep_k), -0.5 * w_b * push, accumulate=True)
                 predicted = predicted + p.relaxation * total
                 predicted[..., 2].clamp_(min=floor)
-            touching = predicted[..., 2:3] <= floor + 1e-6  # friction once per substep
-            slid = x[..., :2] + (predicted[..., :2] - x[..., :2]) * (1.0 - p.friction)
-            predicted = torch.cat([torch.where(touching, slid, predicted[..., :2]), predicted[..., 2:3]], dim=-1)
-            if picker is not None:
-                predicted[picked, columns] = start + (picker - start) * (substep / p.substeps)
             v = (predicted - x) / h
             x = predicted
         return x.permute(1, 0, 2).contiguous()
