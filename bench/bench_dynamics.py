@@ -1,0 +1,87 @@
+"""Benchmark: batched rollouts and one planning decision, GNN and XPBD, CPU (and CUDA if present).
+
+For K candidates on a planning mesh of a Trousers garment (about 280 vertices): wall seconds of the
+rollouts (10 pull + 6 settle model steps) per model and dtype, and of one planning decision
+(sampling + rollouts + scoring). The GNN is the full (paper) config with untrained weights: speed
+does not depend on them. With ``--data`` (a medor-collect directory) it also prints the prediction
+error against the simulator on the recorded pick-and-places: GNN (``--checkpoint``), XPBD and
+"no motion".
+
+Usage: ``.venv/bin/python bench/bench_dynamics.py [--ks 50 500] [--dtypes float32 bfloat16] [--data DIR]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from medor_core.camera import PinholeCamera
+from medor_core.types import ClothMesh
+from medor_dynamics.gnn import CONFIGS, GnnDynamics, load_checkpoint
+from medor_dynamics.rollout import RolloutConfig, predict
+from medor_dynamics.xpbd import XpbdModel
+from medor_planner.planner import PlannerConfig, plan
+from medor_planner.sampler import SamplerConfig
+from medor_core.canonical import lying_pose
+from medor_planner.planner import rollout_request
+from medor_planner.sampler import sample_actions
+from medor_sim_bridge.garments import downsample, make_garment
+
+
+def planning_mesh(category: str, seed: int) -> ClothMesh:
+    """The garment's planning mesh laid front up (two layers, some collision edges)."""
+    garment = make_garment(category, seed)
+    planning = downsample(garment)
+    return ClothMesh(positions=lying_pose(planning.rest_positions), faces=planning.faces,
+                     rest_positions=planning.rest_positions, visibility=None, category=category)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--ks", type=int, nargs="+", default=[50, 500])
+    parser.add_argument("--models", nargs="+", default=["xpbd", "gnn"])
+    parser.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"])
+    parser.add_argument("--devices", nargs="+", default=["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--data", help="medor-collect directory for the prediction-error comparison")
+    parser.add_argument("--checkpoint", help="GNN model.pt for the prediction-error comparison")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    mesh = planning_mesh("Trousers", 0)
+    camera = PinholeCamera.top_down()
+    print(f"planning mesh: {mesh.num_vertices} vertices, {mesh.num_faces} faces; torch threads {args.threads}")
+    print("| model | device | dtype | K | rollouts s | decision s |\n|---|---|---|---|---|---|")
+    for device in args.devices:
+        for name in args.models:
+            model = XpbdModel() if name == "xpbd" else GnnDynamics(CONFIGS["full"]).eval().to(device)
+            for dtype in args.dtypes:
+                if name == "xpbd" and dtype == "bfloat16":
+                    continue  # position-based constraints need float32 precision
+                config = RolloutConfig(device=device, dtype=dtype)
+                for k in args.ks:
+                    sampler = SamplerConfig(num_candidates=k)
+                    request = rollout_request(mesh, sample_actions(mesh, camera, np.random.default_rng(0), sampler))
+                    rollouts = predict(model, request, config).compute_time_s
+                    begin = time.perf_counter()
+                    plan(mesh, camera, lambda r: predict(model, r, config), np.random.default_rng(0),
+                         PlannerConfig(sampler=sampler))
+                    decision = time.perf_counter() - begin
+                    print(f"| {name} | {device} | {dtype} | {k} + no-op | {rollouts:.2f} | {decision:.2f} |", flush=True)
+    if args.data:
+        from medor_dynamics.train import load_records, validation_error
+
+        records = load_records(args.data)
+        models = {"xpbd": XpbdModel()}
+        if args.checkpoint:
+            models["gnn"] = load_checkpoint(args.checkpoint)
+        print("\n| model | final mean vertex error (mm) | no motion (mm) |\n|---|---|---|")
+        for name, model in models.items():
+            error, still = validation_error(model, records)
+            print(f"| {name} | {1000 * error:.1f} | {1000 * still:.1f} |")
+
+
+if __name__ == "__main__":
+    main()
