@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import os
-import sys
+import signal
+import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -36,5 +38,21 @@ def tools_path(monkeypatch):
     return REPO_ROOT / "tools"
 
 
-def python_executable() -> str:
-    return sys.executable
+def spin_until(executor, condition, timeout: float) -> bool:
+    """Spin ``executor`` until ``condition()`` holds or ``timeout`` seconds pass; returns whether it held."""
+    deadline = time.monotonic() + timeout
+    while not condition() and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.05)
+    return bool(condition())
+
+
+def stop_process(process: subprocess.Popen) -> str:
+    """Stop a node process with SIGINT (SIGKILL after 15 s); returns what it printed, if piped."""
+    if process.poll() is None:
+        process.send_signal(signal.SIGINT)
+    try:
+        output = process.communicate(timeout=15)[0]
+    except subprocess.TimeoutExpired:
+        process.kill()
+        output = process.communicate()[0]
+    return output or ""

@@ -6,15 +6,13 @@ DDS domain is private to this test run and discovery stays on localhost (see con
 
 from __future__ import annotations
 
-import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT
+from conftest import REPO_ROOT, spin_until, stop_process
 
 GRID = 7
 SIDE = 0.21
@@ -26,19 +24,8 @@ def peer_process():
                                 "--grid", str(GRID), "--side", str(SIDE), "--rate", "10"],
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     yield process
-    process.send_signal(signal.SIGINT)
-    try:
-        process.wait(timeout=10)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        process.wait()
+    stop_process(process)
 
-
-def spin_until(executor, condition, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while not condition() and time.monotonic() < deadline:
-        executor.spin_once(timeout_sec=0.05)
-    return condition()
 
 
 def test_mesh_and_rollout_service_cross_process_boundary(peer_process, ros_context):
@@ -58,7 +45,7 @@ def test_mesh_and_rollout_service_cross_process_boundary(peer_process, ros_conte
         node.create_subscription(ClothMeshMsg, "/sim/cloth_state",
                                  lambda msg: meshes.append(codecs.cloth_mesh_from_msg(msg)), 10)
         assert spin_until(executor, lambda: meshes, timeout=30.0), (
-            "no ClothMesh from the peer process; its output:\n" + _drain(peer_process))
+            "no ClothMesh from the peer process; its output:\n" + stop_process(peer_process))
         mesh = meshes[0]
         assert mesh.num_vertices == GRID * GRID and mesh.num_faces == 2 * (GRID - 1) ** 2
         np.testing.assert_allclose(np.ptp(mesh.positions, axis=0), [SIDE, SIDE, 0.0], atol=1e-6)
@@ -84,14 +71,6 @@ def test_mesh_and_rollout_service_cross_process_boundary(peer_process, ros_conte
         executor.shutdown()
         node.destroy_node()
 
-
-def _drain(process: subprocess.Popen) -> str:
-    process.send_signal(signal.SIGINT)
-    try:
-        return process.communicate(timeout=10)[0]
-    except subprocess.TimeoutExpired:
-        process.kill()
-        return process.communicate()[0]
 
 
 def test_foundation_demo_runs_two_processes_end_to_end():

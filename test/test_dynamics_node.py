@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import signal
 import subprocess
 import sys
 import time
@@ -11,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT
+from conftest import REPO_ROOT, stop_process
 
 NODE = [sys.executable, "-m", "medor_dynamics.dynamics_node", "--ros-args", "--params-file",
         str(REPO_ROOT / "config" / "dynamics.yaml")]
@@ -22,12 +21,7 @@ def node_process():
     process = subprocess.Popen(NODE + ["-p", "pull_steps:=3", "-p", "settle_steps:=2"],
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     yield process
-    process.send_signal(signal.SIGINT)
-    try:
-        process.wait(timeout=15)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        process.wait()
+    stop_process(process)
 
 
 def call(executor, client, request, timeout=60.0):

@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 import math
-import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT
+from conftest import REPO_ROOT, spin_until, stop_process
 
 PARAMS = ["category:=Skirt", "seed:=3", "resolution:=0.03", "initial_state_mode:=flat", "move_steps:=20",
           "settle_steps:=5", "image_width:=64", "image_height:=64", "idle_publish_hz:=2.0"]
@@ -25,19 +23,8 @@ def sim_process():
         command += ["-p", param]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     yield process
-    process.send_signal(signal.SIGINT)
-    try:
-        process.wait(timeout=15)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        process.wait()
+    stop_process(process)
 
-
-def spin_until(executor, condition, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while not condition() and time.monotonic() < deadline:
-        executor.spin_once(timeout_sec=0.05)
-    return bool(condition())
 
 
 def test_sim_node_resets_publishes_and_executes_goals(sim_process, ros_context):
@@ -92,7 +79,7 @@ def test_sim_node_resets_publishes_and_executes_goals(sim_process, ros_context):
         malformed.place.x = math.nan
         goals.publish(malformed)
         assert spin_until(executor, lambda: {"outside", "nan"} <= {s.goal_id for s in statuses if s.is_final}, 30.0), (
-            statuses, _output(sim_process))
+            statuses, stop_process(sim_process))
         final = {s.goal_id: s for s in statuses if s.is_final}
         assert final["outside"].state == ExecutionState.REJECTED and "outside" in final["outside"].reason
         assert final["nan"].state == ExecutionState.REJECTED and "malformed" in final["nan"].reason
@@ -101,11 +88,3 @@ def test_sim_node_resets_publishes_and_executes_goals(sim_process, ros_context):
         executor.shutdown()
         node.destroy_node()
 
-
-def _output(process: subprocess.Popen) -> str:
-    process.send_signal(signal.SIGINT)
-    try:
-        return process.communicate(timeout=15)[0]
-    except subprocess.TimeoutExpired:
-        process.kill()
-        return process.communicate()[0]

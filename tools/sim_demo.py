@@ -32,27 +32,6 @@ def spin_until(executor, condition, timeout: float) -> bool:
     return bool(condition())
 
 
-def write_strip(path: Path, frames: list, actions: list, camera, titles: list[str]) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, len(frames), figsize=(3.2 * len(frames), 3.4), squeeze=False)
-    for i, (ax, frame) in enumerate(zip(axes[0], frames)):
-        ax.imshow(frame.depth, cmap="viridis_r", vmin=0.5, vmax=0.65)
-        if i < len(actions):
-            pick_uv, place_uv = camera.project(np.stack([actions[i].pick, actions[i].place]))[0]
-            ax.annotate("", xy=place_uv, xytext=pick_uv, arrowprops=dict(arrowstyle="->", color="red", lw=1.5))
-            ax.plot(*pick_uv, "ro", markersize=4)
-        ax.set_title(titles[i], fontsize=8)
-        ax.axis("off")
-    fig.suptitle("sim_node depth frames (red: the next pick-and-place)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--category", default="Shirt")
@@ -72,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     from sensor_msgs.msg import CameraInfo, Image
 
     from medor_core import codecs
-    from medor_core.camera import PinholeCamera
+    from medor_core.depth_strip import write_depth_strip
     from medor_core.metrics import coverage
     from medor_core.types import EpisodeRequest, PickPlaceAction
 
@@ -109,7 +88,6 @@ def main(argv: list[str] | None = None) -> int:
             return (codecs.depth_from_image_msg(images[-1], infos[-1]), codecs.cloth_mesh_from_msg(meshes[-1]))
 
         frame, mesh = fresh_observation()
-        camera = PinholeCamera(frame.intrinsics)
         frames, actions = [frame], []
         titles = [f"initial: coverage {coverage(mesh.positions):.4f} m²"]
         print(f"demo: {titles[0]}")
@@ -134,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"coverage {coverage(mesh.positions):.4f} m²")
         args.out.mkdir(parents=True, exist_ok=True)
         strip = args.out / "sim_demo.png"
-        write_strip(strip, frames, actions, camera, titles)
+        write_depth_strip(strip, frames, actions, titles, "sim_node depth frames (red: the next pick-and-place)")
         print(f"demo: wrote {strip}")
         return 0
     finally:

@@ -88,7 +88,6 @@ class XpbdModel:
 
     def prepare(self, graph: MeshGraph, faces: np.ndarray, rest_positions: np.ndarray, k: int,
                 device: torch.device, dtype: torch.dtype) -> dict:
-        n = graph.num_nodes
         once = graph.senders < graph.receivers
         rest = torch.as_tensor(np.asarray(rest_positions), dtype=dtype, device=device)
         stretch = np.stack([graph.senders[once].numpy(), graph.receivers[once].numpy()], axis=1)

@@ -27,7 +27,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 
 REPO_CONFIG = Path(__file__).resolve().parents[3] / "config"
 
@@ -80,30 +79,6 @@ def flat_coverage(category: str, seed: int, resolution: float, camera_height: fl
     return depth_coverage(render(camera, flat, garment.faces).depth, camera.intrinsics, camera_height)
 
 
-def write_strip(path: Path, frames, actions, titles) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from medor_core.camera import PinholeCamera
-
-    fig, axes = plt.subplots(1, len(frames), figsize=(3.2 * len(frames), 3.4), squeeze=False)
-    for i, (ax, frame) in enumerate(zip(axes[0], frames)):
-        ax.imshow(frame.depth, cmap="viridis_r", vmin=0.5, vmax=0.65)
-        if i < len(actions):
-            camera = PinholeCamera(frame.intrinsics)
-            pick_uv, place_uv = camera.project(np.stack([actions[i].pick, actions[i].place]))[0]
-            ax.annotate("", xy=place_uv, xytext=pick_uv, arrowprops=dict(arrowstyle="->", color="red", lw=1.5))
-            ax.plot(*pick_uv, "ro", markersize=4)
-        ax.set_title(titles[i], fontsize=8)
-        ax.axis("off")
-    fig.suptitle("medor-graph: depth frames (red: the planner's next pick-and-place)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--category", default="Shirt")
@@ -132,6 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     from sensor_msgs.msg import CameraInfo, Image
 
     from medor_core import codecs
+    from medor_core.depth_strip import write_depth_strip
     from medor_core.metrics import depth_coverage, normalized_improvement_flattening
 
     def coverage(frame) -> float:
@@ -197,7 +173,8 @@ def main(argv: list[str] | None = None) -> int:
             print(f"medor-graph: action {k + 1} {final.state.name.lower()}: coverage {value:.4f} m^2, NI {ni:+.3f}",
                   flush=True)
         strip = args.out / "graph.png"
-        write_strip(strip, frames, actions, titles)
+        write_depth_strip(strip, frames, actions, titles,
+                          "medor-graph: depth frames (red: the planner's next pick-and-place)")
         summary = {"category": args.category, "seed": args.seed, "coverage_0": coverage_0, "coverage_max": coverage_max,
                    "coverage": coverages, "states": states}
         (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
