@@ -10,7 +10,14 @@ PKG_METADATA := $(foreach p,$(PYTHON_PACKAGES),src/$(p)/setup.py src/$(p)/setup.
 # Tests and nodes share a 2-core machine: one torch/BLAS thread each (see README).
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: setup demo test lock clean
+# The CPU-sized GNN dynamics model shipped under models/ (see models/gnn_cpu.md): regenerates its
+# data and retrains it from scratch (resumable: rerun after an interruption).
+DYNAMICS_DATA := data/dynamics-cpu
+DYNAMICS_RUN := runs/dynamics-cpu
+DYNAMICS_TRAJECTORIES ?= 60
+DYNAMICS_EPOCHS ?= 8
+
+.PHONY: setup demo test lock clean dynamics-model
 setup: $(STAMPS)/packages
 
 $(STAMPS)/venv: tools/check_prereqs.sh
@@ -36,6 +43,11 @@ demo: setup
 
 test: setup
 	$(PY) -m pytest
+
+dynamics-model: setup
+	$(VENV)/bin/medor-collect --out $(DYNAMICS_DATA) --categories Trousers --trajectories $(DYNAMICS_TRAJECTORIES) --workers 2 --seed 0
+	$(VENV)/bin/medor-train-dynamics --data $(DYNAMICS_DATA) --out $(DYNAMICS_RUN) --model cpu --epochs $(DYNAMICS_EPOCHS) --learning-rate 3e-4 --seed 0 --threads 2
+	mkdir -p models && cp $(DYNAMICS_RUN)/model.pt models/gnn_cpu.pt && cp $(DYNAMICS_RUN)/metrics.json models/gnn_cpu_metrics.json && cp $(DYNAMICS_RUN)/loss.png models/gnn_cpu_loss.png
 
 lock:
 	$(PYTHON) tools/lock_requirements.py

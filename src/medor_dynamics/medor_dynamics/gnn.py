@@ -10,7 +10,8 @@ over ``dt`` = 0.05 s, and the picked node follows the picker kinematically (Algo
 Input and output normalisation statistics are buffers of the model, so they travel in its
 checkpoint.
 
-Configs: ``full`` (the paper's sizes) and ``tiny`` (same code path, for CPU tests).
+Configs: ``full`` (the paper's sizes), ``cpu`` (64 units, 2 hidden layers, 5 message-passing steps:
+the CPU-sized model under models/) and ``tiny`` (same code path, for tests).
 """
 
 from __future__ import annotations
@@ -42,6 +43,8 @@ class GnnConfig:
 
 CONFIGS = {
     "full": GnnConfig(),
+    # trainable and usable for planning on a 2-core CPU (the model shipped under models/)
+    "cpu": GnnConfig(hidden=64, mlp_layers=2, message_passing_steps=5),
     "tiny": GnnConfig(hidden=16, mlp_layers=1, message_passing_steps=2, history=2),
 }
 
