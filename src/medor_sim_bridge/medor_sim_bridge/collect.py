@@ -133,6 +133,7 @@ def collect_trajectory(world, camera: PinholeCamera, config: CollectConfig, cate
     for attempt in range(config.max_attempts):
         rng = np.random.default_rng([config.seed, CATEGORIES.index(category), index, attempt])
         try:
+            world.load(garment)  # a fresh model for every attempt, also after a divergence
             random_initial_state(world, garment, camera, rng, episode, config.primitive())
             record: dict[str, list] = {name: [] for name in ("depth", "mask", "canonical_image", "sim_positions",
                                                              "picks", "places", "picked_vertex",

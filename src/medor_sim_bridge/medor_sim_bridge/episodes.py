@@ -138,8 +138,10 @@ def random_action(world: ClothWorld, camera: PinholeCamera, rng: np.random.Gener
 def random_initial_state(world: ClothWorld, garment: Garment, camera: PinholeCamera, rng: np.random.Generator,
                          params: EpisodeParams, primitive: PrimitiveParams = PrimitiveParams(),
                          flat_pose: np.ndarray | None = None) -> np.ndarray:
-    """Load ``garment`` and bring it to a random initial state (protocol above); returns positions."""
-    world.load(garment)
+    """Bring ``garment`` (loaded unless the world holds it already) to a random initial state
+    (protocol above); returns the positions."""
+    if world.garment is not garment:
+        world.load(garment)
     if rng.random() < params.flat_probability:
         start = flat_pose if flat_pose is not None else flattened_pose(world, garment, params)
         world.set_positions(start)
