@@ -105,3 +105,13 @@ def test_predict_serves_a_request_with_default_steps(mesh):
                              pick_vertices=np.array([0, 1]), num_pull_steps=2, num_settle_steps=1)
     result = predict(model, request)
     assert result.final_positions.shape == (2, mesh.num_vertices, 3) and result.compute_time_s > 0
+
+
+def test_the_shipped_cpu_model_loads_and_predicts(mesh):
+    from conftest import REPO_ROOT
+
+    model = load_checkpoint(REPO_ROOT / "models" / "gnn_cpu.pt")
+    assert model.config == CONFIGS["cpu"]
+    final = rollout(model, mesh, mesh.positions[:2], mesh.positions[:2] + 0.03,
+                    config=RolloutConfig(pull_steps=2, settle_steps=1))
+    assert final.shape == (2, mesh.num_vertices, 3) and np.isfinite(final).all()
