@@ -6,6 +6,8 @@ from collections import defaultdict
 
 import numpy as np
 import pytest
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from medor_core.types import CATEGORIES, InvalidDataError
 from medor_core.canonical import SYMMETRY_ORDER
@@ -30,23 +32,22 @@ def edge_face_counts(faces: np.ndarray) -> dict[tuple[int, int], int]:
     return counts
 
 
+def components(pairs: list[tuple[int, int]]) -> list[set[int]]:
+    """Node sets of the connected components of the graph with these edges (scipy csgraph)."""
+    nodes = sorted({u for pair in pairs for u in pair})
+    index = {u: i for i, u in enumerate(nodes)}
+    rows, cols = zip(*[(index[u], index[v]) for u, v in pairs])
+    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(nodes), len(nodes)))
+    _, labels = connected_components(graph, directed=False)
+    groups: dict[int, set[int]] = defaultdict(set)
+    for u, label in zip(nodes, labels):
+        groups[label].add(u)
+    return list(groups.values())
+
+
 def boundary_loops(faces: np.ndarray) -> list[set[int]]:
     """Vertex sets of the connected components of the boundary edges (edges of one face)."""
-    boundary = [e for e, n in edge_face_counts(faces).items() if n == 1]
-    parent: dict[int, int] = {}
-
-    def find(x):
-        parent.setdefault(x, x)
-        while parent[x] != x:
-            x = parent[x]
-        return x
-
-    for u, v in boundary:
-        parent[find(u)] = find(v)
-    loops: dict[int, set[int]] = defaultdict(set)
-    for u, v in boundary:
-        loops[find(u)].update((u, v))
-    return list(loops.values())
+    return components([e for e, n in edge_face_counts(faces).items() if n == 1])
 
 
 @pytest.fixture(scope="module", params=[(c, s) for c in CATEGORIES for s in SEEDS], ids=lambda p: f"{p[0]}-{p[1]}")
@@ -68,17 +69,7 @@ def test_every_vertex_has_a_single_fan_of_faces(garment):
         around[c].append((a, b))
     assert len(around) == garment.num_vertices, "unreferenced vertices"
     for vertex, rim in around.items():
-        parent = {}
-
-        def find(x):
-            parent.setdefault(x, x)
-            while parent[x] != x:
-                x = parent[x]
-            return x
-
-        for u, v in rim:
-            parent[find(u)] = find(v)
-        assert len({find(u) for edge in rim for u in edge}) == 1, f"vertex {vertex} joins two fans"
+        assert len(components(rim)) == 1, f"vertex {vertex} joins two fans"
 
 
 def test_faces_are_consistently_oriented(garment):
