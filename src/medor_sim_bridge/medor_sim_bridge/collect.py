@@ -34,7 +34,7 @@ from tqdm import tqdm
 from medor_core.camera import PinholeCamera
 from medor_core.types import CATEGORIES
 from medor_sim_bridge.camera_render import render
-from medor_sim_bridge.episodes import EpisodeParams, harris_corner_pixels, random_initial_state
+from medor_sim_bridge.episodes import EpisodeParams, random_initial_state, random_pick
 from medor_sim_bridge.garments import DEFAULT_RESOLUTION_M, downsample, make_garment
 from medor_sim_bridge.world import (
     PrimitiveParams,
@@ -113,13 +113,7 @@ _ARRAY_FIELDS = [f.name for f in fields(Trajectory) if f.name not in ("category"
 
 def planner_style_action(positions: np.ndarray, mask: np.ndarray, depth: np.ndarray, camera: PinholeCamera,
                          rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    corners = harris_corner_pixels(mask)
-    pool = corners if len(corners) and rng.random() < 0.9 else np.argwhere(mask)
-    row, column = pool[rng.integers(len(pool))]
-    single = np.full(depth.shape, np.nan, np.float32)
-    single[row, column] = depth[row, column]
-    point, _ = camera.back_project(single)
-    pick = positions[np.argmin(np.linalg.norm(positions - point[0], axis=1))]
+    pick = random_pick(positions, mask, depth, camera, rng, corner_probability=0.9)
     direction = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(0.0, 0.5)])
     direction /= max(np.linalg.norm(direction), 1e-9)
     return pick, pick + direction * rng.uniform(0.05, 0.2)

@@ -114,20 +114,25 @@ def harris_corner_pixels(mask: np.ndarray) -> np.ndarray:
     return corners.astype(int)
 
 
+def random_pick(positions: np.ndarray, mask: np.ndarray, depth: np.ndarray, camera: PinholeCamera,
+                rng: np.random.Generator, corner_probability: float) -> np.ndarray:
+    """(3,) a cloth vertex of (V, 3) ``positions``: the one nearest the back-projection of a Harris
+    corner of the cloth ``mask`` (probability ``corner_probability``) or of a uniform cloth pixel."""
+    corners = harris_corner_pixels(mask)
+    pool = corners if len(corners) and rng.random() < corner_probability else np.argwhere(mask)
+    row, column = pool[rng.integers(len(pool))]
+    single = np.full(depth.shape, np.nan, np.float32)
+    single[row, column] = depth[row, column]
+    point, _ = camera.back_project(single)
+    return positions[np.argmin(np.linalg.norm(positions - point[0], axis=1))]
+
+
 def random_action(world: ClothWorld, camera: PinholeCamera, rng: np.random.Generator,
                   params: EpisodeParams) -> tuple[np.ndarray, np.ndarray]:
-    """A random pick (a cloth vertex under a Harris-corner or uniform cloth pixel) and place point."""
-    garment = world.garment
+    """A random pick (``random_pick``) and a place point in the table plane (protocol above)."""
     positions = world.positions()
-    frame = render(camera, positions, garment.faces)
-    cloth_pixels = np.argwhere(frame.mask)
-    corners = harris_corner_pixels(frame.mask)
-    pool = corners if len(corners) and rng.random() < params.corner_probability else cloth_pixels
-    row, column = pool[rng.integers(len(pool))]
-    depth = np.full(frame.depth.shape, np.nan, np.float32)
-    depth[row, column] = frame.depth[row, column]
-    point, _ = camera.back_project(depth)
-    pick = positions[np.argmin(np.linalg.norm(positions - point[0], axis=1))]
+    frame = render(camera, positions, world.garment.faces)
+    pick = random_pick(positions, frame.mask, frame.depth, camera, rng, params.corner_probability)
     distance = rng.uniform(*params.pixel_distance_range) * params.metres_per_reference_pixel
     angle = rng.uniform(0, 2 * math.pi)
     place = pick + np.array([distance * math.cos(angle), distance * math.sin(angle), params.place_lift])

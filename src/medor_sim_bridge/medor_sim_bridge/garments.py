@@ -23,7 +23,6 @@ import numpy as np
 from matplotlib.path import Path as PolygonPath
 from scipy.spatial import Delaunay, cKDTree
 
-from medor_core.canonical import SYMMETRY_ORDER
 from medor_core.types import CATEGORIES, InvalidDataError
 
 #: Sim-mesh edge length, metres: 190-550 vertices (mean ~350), a pick-and-place in a few seconds.
@@ -86,10 +85,6 @@ class Garment:
     @property
     def num_vertices(self) -> int:
         return int(self.rest_positions.shape[0])
-
-    @property
-    def symmetry_order(self) -> int:
-        return SYMMETRY_ORDER[self.category]
 
     def extents(self) -> np.ndarray:
         """(3,) float64 size of the canonical pose along x, y, z, metres."""
