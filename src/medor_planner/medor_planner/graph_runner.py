@@ -1,8 +1,8 @@
 """``medor-graph``: start, watch and stop the node graph (one process per node, no launch system).
 
-Starts sim_node (its first episode: a random crumpled ``--category`` garment of ``--seed``),
-dynamics_node and planner_node, the planner on the ground-truth /sim/cloth_state (oracle
-perception, until the perception node exists). It watches /gripper/status and /sim/cloth_state,
+Starts sim_node (its first episode: a random crumpled ``--category`` garment of ``--seed``) and
+dynamics_node, takes the first frame as the initial state, then starts planner_node on the
+ground-truth /sim/cloth_state (oracle perception, until the perception node exists). It watches /gripper/status and /sim/cloth_state,
 prints the coverage and the flattening NI = (C_t - C_0) / (C_max - C_0) after each of ``--actions``
 pick-and-places. Coverage here is the table area the cloth hides from the camera (cloth pixels of
 the depth frame times their footprint), which does not depend on the mesh's resolution; C_max is
@@ -122,9 +122,6 @@ def main(argv: list[str] | None = None) -> int:
               log_dir),
         start("dynamics_node", "medor_dynamics.dynamics_node", args.config / "dynamics.yaml",
               {"model": args.model, "checkpoint": args.checkpoint or '""'}, log_dir),
-        start("planner_node", "medor_planner.planner_node", args.config / "planner.yaml",
-              {"mesh_topic": "/sim/cloth_state", "num_candidates": args.candidates, "max_actions": args.actions},
-              log_dir),
     ]
     rclpy.init()
     node = rclpy.create_node("medor_graph")
@@ -155,6 +152,10 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         mesh, frame = observation_after(-1)
+        # the planner starts only now, so that this first frame is the state before any action
+        nodes.append(start("planner_node", "medor_planner.planner_node", args.config / "planner.yaml",
+                           {"mesh_topic": "/sim/cloth_state", "num_candidates": args.candidates,
+                            "max_actions": args.actions}, log_dir))
         coverage_0 = coverage(frame)
         coverages, states = [], []
         frames, titles, actions = [frame], [f"start: C {coverage_0:.4f} m², C_max {coverage_max:.4f}"], []
