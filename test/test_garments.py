@@ -11,7 +11,7 @@ from scipy.sparse.csgraph import connected_components
 
 from medor_core.types import CATEGORIES, InvalidDataError
 from medor_core.canonical import SYMMETRY_ORDER
-from medor_sim_bridge.garments import downsample, make_garment
+from medor_sim_bridge.garments import SHEET_SIDE_M, downsample, make_garment
 
 OPENINGS = {
     "Trousers": {"waist", "left_leg", "right_leg"},
@@ -139,7 +139,23 @@ def test_bad_arguments_are_refused():
 
 
 def test_symmetry_orders_are_the_papers():
-    assert SYMMETRY_ORDER == {"Trousers": 2, "Shirt": 1, "Dress": 2, "Skirt": 12, "Jumpsuit": 2}
+    assert SYMMETRY_ORDER == {"Trousers": 2, "Shirt": 1, "Dress": 2, "Skirt": 12, "Jumpsuit": 2, "Sheet": 4}
+
+
+def test_the_test_sheet_is_one_flat_square_layer_with_one_boundary_opening():
+    sheet = make_garment("Sheet", 0)
+    p = sheet.rest_positions
+    np.testing.assert_allclose(np.ptp(p, axis=0), [SHEET_SIDE_M, 0.0, SHEET_SIDE_M], atol=1e-6)
+    assert (sheet.layer == 1).all()
+    edges = np.sort(np.vstack([sheet.faces[:, [0, 1]], sheet.faces[:, [1, 2]], sheet.faces[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    assert counts.max() == 2, "a manifold single layer"
+    assert [o.name for o in sheet.openings] == ["edge"]
+    boundary = p[sheet.openings[0].vertices]
+    on_side = np.isclose(np.abs(boundary[:, 0]), SHEET_SIDE_M / 2) | np.isclose(boundary[:, 2] % SHEET_SIDE_M, 0.0)
+    assert on_side.all()
+    assert sheet.canonical_coords.min() >= 0 and sheet.canonical_coords.max() <= 1
+    assert 50 < downsample(sheet).num_vertices < sheet.num_vertices
 
 
 def test_planning_mesh_is_registered_to_the_sim_mesh():

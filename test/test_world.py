@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from medor_core.canonical import lying_pose
+from medor_sim_bridge.episodes import folded_in_half
 from medor_sim_bridge.garments import make_garment
 from medor_sim_bridge.world import (
     BACKENDS,
@@ -48,6 +50,25 @@ def test_pick_and_place_moves_the_picked_point_to_the_place_point(settled):
     assert world.edge_stretch().max() < 1.25, "the cloth tore or overstretched"
     assert np.isfinite(result.frames).all() and result.frames.shape[1:] == (garment.num_vertices, 3)
     assert result.frames.shape[0] == 1 + (FAST.move_steps + FAST.settle_steps) // 5
+
+
+def test_the_picker_takes_the_top_layer_of_a_fold_not_the_layer_under_it():
+    sheet = make_garment("Sheet", 0, 0.025)
+    flat = lying_pose(sheet.rest_positions, height=0.004)
+    world = make_world(WorldConfig())
+    try:
+        world.load(sheet, flat)
+        folded = folded_in_half(world, flat, settle_s=0.1)
+        edge = np.flatnonzero(folded[:, 0] < folded[:, 0].min() + 0.005)
+        top = edge[np.argmax(folded[edge, 2])]
+        below = np.linalg.norm(folded - folded[top], axis=1)
+        below[top] = np.inf
+        assert below.min() < PrimitiveParams().picker_radius, "a vertex of the lower layer lies within reach"
+        nearest, grabbed = world.vertices_to_grab(folded[top], PrimitiveParams())
+        assert nearest == top
+        assert (folded[grabbed, 2] > folded[top, 2] - 0.002).all(), "grabbed a vertex of the layer below"
+    finally:
+        world.close()
 
 
 def test_positions_keep_the_garment_vertex_order(settled):

@@ -12,8 +12,8 @@ import math
 
 import numpy as np
 
-#: Order of rotation symmetry about the vertical axis (paper Table 6).
-SYMMETRY_ORDER = {"Trousers": 2, "Shirt": 1, "Dress": 2, "Skirt": 12, "Jumpsuit": 2}
+#: Order of rotation symmetry about the vertical axis (paper Table 6; the square test sheet: 4).
+SYMMETRY_ORDER = {"Trousers": 2, "Shirt": 1, "Dress": 2, "Skirt": 12, "Jumpsuit": 2, "Sheet": 4}
 
 
 def lying_pose(rest_positions: np.ndarray, yaw: float = 0.0, height: float = 0.01) -> np.ndarray:

@@ -15,6 +15,11 @@ import numpy as np
 
 #: Garment categories, as in the paper (CLOTH3D subsets); ``ClothMesh.category`` is one of them or "".
 CATEGORIES = ("Trousers", "Shirt", "Dress", "Skirt", "Jumpsuit")
+#: A square single-layer test cloth of the simulator (the folded-sheet sanity check of cloth
+#: manipulation), not a garment: no learned model knows it.
+SHEET = "Sheet"
+#: What ``ClothMesh.category`` and a reset's category may name ("" too: unknown / default).
+CLOTH_KINDS = CATEGORIES + (SHEET,)
 #: Tasks of the paper.
 TASKS = ("flattening", "canonicalization")
 #: Initial-state modes of an episode reset (see ``medor_msgs/srv/ResetEpisode``).
@@ -92,7 +97,7 @@ class ClothMesh:
             if visibility.dtype != np.bool_ and not np.isin(visibility, (0, 1)).all():
                 raise InvalidDataError("visibility: values must be 0 or 1")
             _set(self, "visibility", _array("visibility", visibility, np.bool_, (n,)))
-        _choice("category", self.category, CATEGORIES)
+        _choice("category", self.category, CLOTH_KINDS)
         _choice("source", self.source, MESH_SOURCES)
 
     @property
@@ -286,7 +291,7 @@ class EpisodeRequest:
     test_state_index: int = 0
 
     def __post_init__(self) -> None:
-        _choice("category", self.category, CATEGORIES)
+        _choice("category", self.category, CLOTH_KINDS)
         _choice("task", self.task, TASKS, empty_ok=False)
         _choice("initial_state_mode", self.initial_state_mode, INITIAL_STATE_MODES, empty_ok=False)
         if not 0 <= self.seed < 2**32:

@@ -16,7 +16,8 @@ epoch and saved in the checkpoint. ``checkpoint.pt`` (weights, optimiser, epoch,
 written atomically after every epoch; a restart resumes from it. With ``torchrun --nproc_per_node
 N`` each process trains on every N-th batch, data parallel as DDP does it (torch.distributed, gloo:
 parameters broadcast from rank 0, gradients all-reduced and averaged every step); rank 0 writes.
-Outputs in ``--out``: checkpoint.pt, model.pt (weights only), metrics.json, loss.png.
+Outputs in ``--out``: checkpoint.pt (the last epoch), model.pt (weights only, the epoch of the lowest
+validation error so far: model selection on the held-out split), metrics.json, loss.png.
 """
 
 from __future__ import annotations
@@ -244,7 +245,8 @@ def train(data: str | Path, out: str | Path, config: TrainConfig, progress: bool
             save_checkpoint(checkpoint_path, model, {"optimizer": optimizer.state_dict(),
                                                      "scheduler": scheduler.state_dict(),
                                                      "history": json.dumps(metrics)})
-            save_checkpoint(out / "model.pt", model)
+            if val_error <= min(m["val_error_m"] for m in metrics):  # model.pt: the best validation epoch
+                save_checkpoint(out / "model.pt", model)
             tmp = out / ".metrics.json.tmp"
             tmp.write_text(json.dumps({"config": config.__dict__, "epochs": metrics}, indent=1))
             os.replace(tmp, out / "metrics.json")

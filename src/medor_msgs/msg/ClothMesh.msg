@@ -12,6 +12,8 @@ string CATEGORY_SHIRT = "Shirt"
 string CATEGORY_DRESS = "Dress"
 string CATEGORY_SKIRT = "Skirt"
 string CATEGORY_JUMPSUIT = "Jumpsuit"
+# A square single-layer test cloth of the simulator, not a garment.
+string CATEGORY_SHEET = "Sheet"
 
 # Number of vertices N. Every per-vertex array below has N rows (or is empty where optional).
 uint32 num_vertices

@@ -23,10 +23,12 @@ import numpy as np
 from matplotlib.path import Path as PolygonPath
 from scipy.spatial import Delaunay, cKDTree
 
-from medor_core.types import CATEGORIES, InvalidDataError
+from medor_core.types import CATEGORIES, CLOTH_KINDS, SHEET, InvalidDataError
 
 #: Sim-mesh edge length, metres: 190-550 vertices (mean ~350), a pick-and-place in a few seconds.
 DEFAULT_RESOLUTION_M = 0.018
+#: Side of the square test sheet (``make_garment("Sheet", ...)``), metres.
+SHEET_SIDE_M = 0.2
 #: Vertex-clustering voxel of the planning (dynamics) mesh, metres (paper).
 PLANNING_VOXEL_M = 0.025
 
@@ -319,10 +321,12 @@ def _category_box(category: str) -> tuple[np.ndarray, np.ndarray]:
 
 def make_garment(category: str, seed: int, resolution: float = DEFAULT_RESOLUTION_M) -> Garment:
     """A seeded random instance of ``category`` with sim-mesh edge length about ``resolution``."""
-    if category not in CATEGORIES:
-        raise InvalidDataError(f"category: {category!r} is not one of {CATEGORIES}")
+    if category not in CLOTH_KINDS:
+        raise InvalidDataError(f"category: {category!r} is not one of {CLOTH_KINDS}")
     if not 0.003 <= resolution <= 0.05:
         raise InvalidDataError(f"resolution: {resolution} m is outside [0.003, 0.05]")
+    if category == SHEET:
+        return _make_sheet(seed, resolution)
     rng = np.random.default_rng([seed, CATEGORIES.index(category)])
     outline, depth = _outline(category, rng)
     pattern = _triangulate(outline, resolution)
@@ -356,6 +360,22 @@ def make_garment(category: str, seed: int, resolution: float = DEFAULT_RESOLUTIO
     return Garment(category=category, seed=seed, rest_positions=positions.astype(np.float32), faces=faces,
                    canonical_coords=canonical.astype(np.float32), layer=layer, pattern_uv=uv.astype(np.float32),
                    openings=tuple(openings), resolution=resolution)
+
+
+def _make_sheet(seed: int, resolution: float) -> Garment:
+    """The square single-layer test sheet, hanging in the x-z plane as its canonical pose (so that
+    ``lying_pose`` lays it flat like a garment); every boundary edge is one opening "edge"."""
+    half = SHEET_SIDE_M / 2
+    outline = [((-half, 0.0), "edge"), ((half, 0.0), "edge"), ((half, SHEET_SIDE_M), "edge"),
+               ((-half, SHEET_SIDE_M), "edge")]
+    pattern = _triangulate(outline, resolution)
+    uv = pattern.points
+    positions = np.column_stack([uv[:, 0], np.zeros(len(uv)), uv[:, 1]])
+    canonical = np.column_stack([uv[:, 0] / SHEET_SIDE_M + 0.5, np.full(len(uv), 0.5), uv[:, 1] / SHEET_SIDE_M])
+    return Garment(category=SHEET, seed=seed, rest_positions=positions.astype(np.float32), faces=pattern.faces,
+                   canonical_coords=np.clip(canonical, 0.0, 1.0).astype(np.float32),
+                   layer=np.ones(len(uv), np.int8), pattern_uv=uv.astype(np.float32),
+                   openings=(Opening(name="edge", vertices=pattern.boundary.copy()),), resolution=resolution)
 
 
 def downsample(garment: Garment, voxel: float = PLANNING_VOXEL_M) -> PlanningMesh:

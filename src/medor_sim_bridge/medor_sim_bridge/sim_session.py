@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from medor_core.camera import PinholeCamera
-from medor_core.types import CATEGORIES, ClothMesh, DepthFrame, EpisodeRequest, EpisodeResult, PickPlaceAction
+from medor_core.types import CLOTH_KINDS, ClothMesh, DepthFrame, EpisodeRequest, EpisodeResult, PickPlaceAction
 from medor_sim_bridge.camera_render import render, visible_vertices
 from medor_sim_bridge.episodes import (
     EpisodeParams,
@@ -65,8 +65,8 @@ class SimConfig:
     def __post_init__(self) -> None:
         if self.backend not in BACKENDS:
             raise ValueError(f"backend: {self.backend!r} is not one of {BACKENDS}")
-        if self.category not in CATEGORIES:
-            raise ValueError(f"category: {self.category!r} is not one of {CATEGORIES}")
+        if self.category not in CLOTH_KINDS:
+            raise ValueError(f"category: {self.category!r} is not one of {CLOTH_KINDS}")
 
 
 @dataclass(frozen=True, eq=False)

@@ -2,7 +2,9 @@
 
 A world holds one garment on a table (z = 0) and a spherical picker. Positions are always read in
 the garment's vertex order. The pick-and-place primitive (reference code) is shared by both
-backends: grab the vertex nearest the pick point (and those within the picker radius of it), move
+backends: grab the vertex nearest the pick point and the cloth around it within the picker radius
+(only vertices joined to it by mesh edges inside that radius: a gripper closing on the top layer
+does not take the layers under it, which would make a fold impossible to open), move
 the picker along the straight line to the place point in ``move_steps`` control steps of
 ``control_dt`` (paper: 50 x 0.01 s), release, settle ``settle_steps`` (30). Each control step runs
 as many physics steps of the backend's own timestep as fit. After every control step the state is
@@ -32,6 +34,8 @@ import tempfile
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from medor_core.topology import edge_lengths, unique_edges
 from medor_sim_bridge.garments import Garment
@@ -205,7 +209,8 @@ class ClothWorld(abc.ABC):
             self.advance(control_dt)
 
     def vertices_to_grab(self, pick: np.ndarray, params: PrimitiveParams) -> tuple[int, np.ndarray]:
-        """Nearest vertex to ``pick`` (within reach) and all vertices within the picker radius of it."""
+        """Nearest vertex to ``pick`` (within reach) and the vertices within the picker radius of it
+        that are joined to it through mesh edges inside that radius (its own layer, not those under it)."""
         positions = self.positions()
         distance = np.linalg.norm(positions - pick, axis=1)
         nearest = int(np.argmin(distance))
@@ -213,8 +218,13 @@ class ClothWorld(abc.ABC):
         if distance[nearest] > reach:
             raise NothingToGrabError(f"no cloth within {reach:.4f} m of the pick point "
                                      f"(nearest vertex {distance[nearest]:.4f} m away)")
-        around = np.linalg.norm(positions - positions[nearest], axis=1) <= params.picker_radius
-        return nearest, np.flatnonzero(around)
+        around = np.flatnonzero(np.linalg.norm(positions - positions[nearest], axis=1) <= params.picker_radius)
+        inside = np.zeros(len(positions), bool)
+        inside[around] = True
+        edges = self._edges[inside[self._edges].all(axis=1)]
+        graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(positions),) * 2)
+        _, component = connected_components(graph, directed=False)
+        return nearest, around[component[around] == component[nearest]]
 
     def pick_and_place(self, pick: np.ndarray, place: np.ndarray, params: PrimitiveParams = PrimitiveParams(),
                        on_step=None) -> PickPlaceResult:
