@@ -17,7 +17,7 @@ DYNAMICS_RUN := runs/dynamics-cpu
 DYNAMICS_TRAJECTORIES ?= 60
 DYNAMICS_EPOCHS ?= 8
 
-.PHONY: setup demo test lock clean dynamics-model
+.PHONY: setup demo sim-demo test lock clean dynamics-model
 setup: $(STAMPS)/packages
 
 $(STAMPS)/venv: tools/check_prereqs.sh
@@ -38,7 +38,12 @@ $(STAMPS)/packages: $(PKG_METADATA) $(STAMPS)/interfaces
 	$(PY) -c "import rclpy, medor_msgs.msg, medor_core.codecs, torch, open3d, pybullet, mujoco"
 	touch $@
 
+# The sim-in-the-loop demo: sim_node + dynamics_node (XPBD) + planner_node flatten a crumpled Shirt.
 demo: setup
+	$(VENV)/bin/medor-graph --category Shirt --seed 2 --actions 3 --out runs/demo
+
+# The simulator alone, driven with random goals over its topics.
+sim-demo: setup
 	$(PY) tools/sim_demo.py
 
 test: setup
