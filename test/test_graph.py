@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 from scipy.spatial import cKDTree
 
@@ -24,22 +25,24 @@ def test_mesh_edges_go_both_ways_with_rest_lengths():
     assert graph.neighbours.diagonal().all() and graph.neighbours[graph.senders, graph.receivers].all()
 
 
-def test_collision_edges_match_a_brute_force_radius_search_per_candidate():
+@pytest.mark.parametrize("radius", [COLLISION_RADIUS_M, 0.006])
+def test_collision_edges_match_a_brute_force_radius_search_per_candidate(radius):
     mesh = planning_mesh()
     graph = mesh_graph(mesh.faces, mesh.rest_positions)
     rng = np.random.default_rng(0)
     k, n = 5, len(mesh.rest_positions)
     # crumple each candidate differently: squash towards the centre so that far vertices come close
     batch = np.stack([mesh.rest_positions * rng.uniform(0.2, 0.6) + rng.normal(0, 0.005, (n, 3)) for _ in range(k)])
-    senders, receivers = collision_edges(torch.as_tensor(batch), graph.neighbours, chunk=2)
+    senders, receivers = collision_edges(torch.as_tensor(batch), graph.neighbours, radius, chunk=2)
     found = set(zip(senders.tolist(), receivers.tolist()))
     neighbours = graph.neighbours.numpy()
     expected = set()
     for c in range(k):
-        for i, j in cKDTree(batch[c]).query_pairs(COLLISION_RADIUS_M - 1e-9):
+        for i, j in cKDTree(batch[c]).query_pairs(radius - 1e-9):
             if not neighbours[i, j]:
                 expected |= {(c * n + i, c * n + j), (c * n + j, c * n + i)}
-    assert found == expected and len(found) > 100
+    assert found == expected and len(found) > (100 if radius > 0.01 else 4)
+    assert len(senders) == len(found), "an edge found twice"
 
 
 def test_batched_mesh_edges_form_a_disjoint_graph():

@@ -20,8 +20,10 @@ error of 64 mm at these values (no motion: 92 mm; stiffer, less damped values: 8
 bending (compliance 0.01) predicts better (54 mm) but leaves pulled sheets 9% stretched after the
 settle, beyond the 5% the tests allow.
 
-Layout: positions are (N, K, 3), so that every mesh constraint gathers and scatters whole rows of
-K x 3 numbers with an index of the mesh's size, not of K times it: written by hand because no
+Layout: positions are (N, 3, K), so that every mesh constraint gathers and scatters whole rows of
+3 x K numbers with an index of the mesh's size, not of K times it, and every per-constraint
+length is a sum of three contiguous K-vectors (on CPU, reductions over a last axis of 3 and
+``linalg.norm`` took half the time): written by hand because no
 library offers batched position-based cloth over many candidates of one mesh in torch.
 """
 
@@ -108,47 +110,47 @@ class XpbdModel:
         Returns (K, N, 3) positions one model step later."""
         p = self.params
         k, _, n, _ = history.shape
-        x = history[:, -1].permute(1, 0, 2).contiguous()  # (N, K, 3)
-        v = (history[:, -1] - history[:, -2]).permute(1, 0, 2) / p.dt
+        x = history[:, -1].permute(1, 2, 0).contiguous()  # (N, 3, K)
+        v = (history[:, -1] - history[:, -2]).permute(1, 2, 0) / p.dt
         h = p.dt / p.substeps
         columns = torch.arange(k, device=x.device)
-        inverse_mass = torch.ones(n, k, 1, dtype=x.dtype, device=x.device)
+        inverse_mass = torch.ones(n, 1, k, dtype=x.dtype, device=x.device)
         if picker is not None:
-            inverse_mass[picked, columns] = 0.0
-            start = x[picked, columns].clone()
-        gravity = torch.tensor([0.0, 0.0, -GRAVITY], dtype=x.dtype, device=x.device)
+            inverse_mass[picked, :, columns] = 0.0
+            start = x[picked, :, columns].clone()  # (K, 3)
+        gravity = torch.tensor([0.0, 0.0, -GRAVITY], dtype=x.dtype, device=x.device)[:, None]
         # self-repulsion pairs, once per model step (collision edges closer than the thickness)
-        senders, receivers = collision_edges(x.permute(1, 0, 2), constants["neighbours"], p.thickness)
+        senders, receivers = collision_edges(x.permute(2, 0, 1), constants["neighbours"], p.thickness)
         keep = senders < receivers
         rep_k, rep_i, rep_j = senders[keep] // n, senders[keep] % n, receivers[keep] % n
         floor = p.thickness / 2
         for substep in range(1, p.substeps + 1):
             v = v * p.damping + gravity * h
             predicted = x + v * h
-            touching = predicted[..., 2:3] <= floor  # friction before the constraints, so that they have the last word
-            predicted = torch.cat([torch.where(touching, x[..., :2] + (predicted[..., :2] - x[..., :2]) * (1.0 - p.friction),
-                                               predicted[..., :2]), predicted[..., 2:3]], dim=-1)
+            touching = predicted[:, 2:3] <= floor  # friction before the constraints, so that they have the last word
+            predicted = torch.cat([torch.where(touching, x[:, :2] + (predicted[:, :2] - x[:, :2]) * (1.0 - p.friction),
+                                               predicted[:, :2]), predicted[:, 2:3]], dim=1)
             if picker is not None:
-                predicted[picked, columns] = start + (picker - start) * (substep / p.substeps)
+                predicted[picked, :, columns] = start + (picker - start) * (substep / p.substeps)
             for _ in range(p.iterations):
                 for i, j, rest, compliance in constants["groups"]:  # one matching at a time
-                    delta = predicted[j] - predicted[i]  # (E_c, K, 3)
-                    length = delta.norm(dim=2, keepdim=True).clamp_min(1e-9)
+                    delta = predicted[j] - predicted[i]  # (E_c, 3, K)
+                    length = (delta * delta).sum(dim=1, keepdim=True).sqrt_().clamp_min_(1e-9)  # (E_c, 1, K)
                     w_i, w_j = inverse_mass[i], inverse_mass[j]
-                    push = (length - rest) / (w_i + w_j + compliance / (h * h)).clamp_min(1e-9) * (delta / length)
-                    predicted.index_add_(0, i, w_i * push)
-                    predicted.index_add_(0, j, -w_j * push)
-                total = torch.zeros_like(predicted)
+                    share = (1.0 - rest / length) / (w_i + w_j + compliance / (h * h)).clamp_min_(1e-9)
+                    predicted.index_add_(0, i, delta * (w_i * share))
+                    predicted.index_add_(0, j, delta * (-w_j * share))
                 if len(rep_k):
-                    a, b = predicted[rep_i, rep_k], predicted[rep_j, rep_k]  # (C, 3)
+                    a, b = predicted[rep_i, :, rep_k], predicted[rep_j, :, rep_k]  # (C, 3)
                     delta = b - a
-                    length = delta.norm(dim=1, keepdim=True).clamp_min(1e-9)
-                    w_a, w_b = inverse_mass[rep_i, rep_k], inverse_mass[rep_j, rep_k]
+                    length = (delta * delta).sum(dim=1, keepdim=True).sqrt_().clamp_min_(1e-9)
+                    w_a, w_b = inverse_mass[rep_i, :, rep_k], inverse_mass[rep_j, :, rep_k]  # (C, 1)
                     push = (length - p.thickness).clamp_max(0.0) / (w_a + w_b).clamp_min(1e-9) * (delta / length)
+                    total = torch.zeros(n, k, 3, dtype=x.dtype, device=x.device)
                     total.index_put_((rep_i, rep_k), 0.5 * w_a * push, accumulate=True)
                     total.index_put_((rep_j, rep_k), -0.5 * w_b * push, accumulate=True)
-                predicted = predicted + p.relaxation * total
-                predicted[..., 2].clamp_(min=floor)
+                    predicted = predicted + p.relaxation * total.permute(0, 2, 1)
+                predicted[:, 2].clamp_(min=floor)
             v = (predicted - x) / h
             x = predicted
-        return x.permute(1, 0, 2).contiguous()
+        return x.permute(2, 0, 1).contiguous()
