@@ -5,7 +5,8 @@ positions). Collision edges join nodes closer than R = 0.036 m (paper) that are 
 neighbours; they are rebuilt every model step. K candidate states of the same mesh are batched as
 one disjoint graph of K * N nodes: node ``k * N + i`` is vertex ``i`` of candidate ``k``.
 
-The radius search works per candidate on (chunk, N, N) distance blocks, never on a dense
+The radius search works per candidate on (chunk, N, N) distance blocks (16 candidates at a time: on
+CPU 1.7x faster than 64, which spill the cache), never on a dense
 (K N) x (K N) matrix; torch keeps it on the device of the positions (CPU or CUDA).
 """
 
@@ -58,7 +59,7 @@ def mesh_graph(faces: np.ndarray, rest_positions: np.ndarray) -> MeshGraph:
 
 
 def collision_edges(positions: torch.Tensor, neighbours: torch.Tensor, radius: float = COLLISION_RADIUS_M,
-                    chunk: int = 64) -> tuple[torch.Tensor, torch.Tensor]:
+                    chunk: int = 16) -> tuple[torch.Tensor, torch.Tensor]:
     """Collision edges of a (K, N, 3) batch: senders, receivers (C,) int64 into the K * N nodes,
     both directions, between non-neighbour nodes of the same candidate closer than ``radius``."""
     k, n, _ = positions.shape

@@ -18,7 +18,10 @@ Defaults were chosen against the simulator: on 8 recorded Trousers pick-and-plac
 resolution 0.025) a grid over friction, damping and bending compliance gave a final mean vertex
 error of 64 mm at these values (no motion: 92 mm; stiffer, less damped values: 83 mm). Softer
 bending (compliance 0.01) predicts better (54 mm) but leaves pulled sheets 9% stretched after the
-settle, beyond the 5% the tests allow.
+settle, beyond the 5% the tests allow. On the dynamics data's held-out actions (data/dynamics-cpu,
+30 pick-and-places, "no motion" 68 mm): 4 substeps x 5 iterations (the default) 44.5 mm, 4 x 6
+44.8 mm (1.2x the time), 4 x 4 45.0 mm (but a pulled sheet stays 8.6% stretched), 3 x 4 47.5 mm,
+2 x 6 49.2 mm, 1 x 8 53.1 mm.
 
 Layout: positions are (N, 3, K), so that every mesh constraint gathers and scatters whole rows of
 3 x K numbers with an index of the mesh's size, not of K times it, and every per-constraint
@@ -43,7 +46,7 @@ GRAVITY = 9.81
 class XpbdParams:
     dt: float = 0.05  # s per model step (the GNN's dt: 5 sim steps of 0.01 s)
     substeps: int = 4
-    iterations: int = 6
+    iterations: int = 5  # see the module docstring for 4 and 6
     bend_compliance: float = 2e-3  # m / N per unit inverse mass: floppy, like the simulator's cloth
     thickness: float = 0.006  # m kept between non-neighbour nodes; twice the table offset
     friction: float = 0.3  # share of the tangential motion of table-touching nodes removed per substep
@@ -124,6 +127,11 @@ class XpbdModel:
         keep = senders < receivers
         rep_k, rep_i, rep_j = senders[keep] // n, senders[keep] % n, receivers[keep] % n
         floor = p.thickness / 2
+        gains = []  # per matching, the (E_c, 1, K) share of the correction each end takes (XPBD)
+        for i, j, _, compliance in constants["groups"]:
+            w_i, w_j = inverse_mass[i], inverse_mass[j]
+            denominator = (w_i + w_j + compliance / (h * h)).clamp_min_(1e-9)
+            gains.append((w_i / denominator, -w_j / denominator))
         for substep in range(1, p.substeps + 1):
             v = v * p.damping + gravity * h
             predicted = x + v * h
@@ -133,13 +141,12 @@ class XpbdModel:
             if picker is not None:
                 predicted[picked, :, columns] = start + (picker - start) * (substep / p.substeps)
             for _ in range(p.iterations):
-                for i, j, rest, compliance in constants["groups"]:  # one matching at a time
+                for (i, j, rest, _), (gain_i, gain_j) in zip(constants["groups"], gains):  # one matching at a time
                     delta = predicted[j] - predicted[i]  # (E_c, 3, K)
                     length = (delta * delta).sum(dim=1, keepdim=True).sqrt_().clamp_min_(1e-9)  # (E_c, 1, K)
-                    w_i, w_j = inverse_mass[i], inverse_mass[j]
-                    share = (1.0 - rest / length) / (w_i + w_j + compliance / (h * h)).clamp_min_(1e-9)
-                    predicted.index_add_(0, i, delta * (w_i * share))
-                    predicted.index_add_(0, j, delta * (-w_j * share))
+                    error = 1.0 - rest / length
+                    predicted.index_add_(0, i, delta * (error * gain_i))
+                    predicted.index_add_(0, j, delta * (error * gain_j))
                 if len(rep_k):
                     a, b = predicted[rep_i, :, rep_k], predicted[rep_j, :, rep_k]  # (C, 3)
                     delta = b - a
