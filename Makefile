@@ -15,7 +15,7 @@ export OMP_NUM_THREADS ?= 1
 DYNAMICS_DATA := data/dynamics-cpu
 DYNAMICS_RUN := runs/dynamics-cpu
 DYNAMICS_TRAJECTORIES ?= 60
-DYNAMICS_EPOCHS ?= 8
+DYNAMICS_EPOCHS ?= 12
 
 .PHONY: setup demo sim-demo test lock clean dynamics-model
 setup: $(STAMPS)/packages
@@ -51,7 +51,7 @@ test: setup
 
 dynamics-model: setup
 	$(VENV)/bin/medor-collect --out $(DYNAMICS_DATA) --categories Trousers --trajectories $(DYNAMICS_TRAJECTORIES) --workers 2 --seed 0
-	$(VENV)/bin/medor-train-dynamics --data $(DYNAMICS_DATA) --out $(DYNAMICS_RUN) --model cpu --epochs $(DYNAMICS_EPOCHS) --learning-rate 3e-4 --seed 0 --threads 2
+	$(VENV)/bin/medor-train-dynamics --data $(DYNAMICS_DATA) --out $(DYNAMICS_RUN) --model cpu --epochs $(DYNAMICS_EPOCHS) --learning-rate 3e-4 --noise-std 3e-3 --seed 0 --threads 2
 	mkdir -p models && cp $(DYNAMICS_RUN)/model.pt models/gnn_cpu.pt && cp $(DYNAMICS_RUN)/metrics.json models/gnn_cpu_metrics.json && cp $(DYNAMICS_RUN)/loss.png models/gnn_cpu_loss.png
 
 lock:
