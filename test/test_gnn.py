@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from medor_core.types import ClothMesh, RolloutRequest
-from medor_dynamics.gnn import CONFIGS, GnnDynamics, load_checkpoint, save_checkpoint
+from medor_dynamics.gnn import CONFIGS, GnnDynamics, InteractionBlock, load_checkpoint, save_checkpoint
 from medor_dynamics.graph import mesh_graph
 from medor_dynamics.rollout import RolloutConfig, predict, rollout
 from medor_sim_bridge.garments import downsample, make_garment
@@ -41,6 +41,19 @@ def test_forward_gives_one_acceleration_per_node_and_gradients_flow(mesh):
     assert output.shape == (3 * mesh.num_vertices, 3)
     output.square().mean().backward()
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in model.parameters() if p.requires_grad)
+
+
+def test_an_interaction_block_is_the_mlp_of_the_concatenated_edge_input():
+    block = InteractionBlock(CONFIGS["tiny"])
+    torch.manual_seed(0)
+    nodes, edges = torch.randn(12, 16), torch.randn(30, 16)
+    senders, receivers = torch.randint(0, 12, (30,)), torch.randint(0, 12, (30,))
+    expected_edges = edges + block.edge_mlp(torch.cat([edges, nodes[senders], nodes[receivers]], dim=1))
+    aggregated = torch.zeros_like(nodes).index_add_(0, receivers, expected_edges)
+    expected_nodes = nodes + block.node_mlp(torch.cat([nodes, aggregated], dim=1))
+    got_nodes, got_edges = block(nodes, edges, senders, receivers)
+    torch.testing.assert_close(got_edges, expected_edges)
+    torch.testing.assert_close(got_nodes, expected_nodes)
 
 
 def test_edges_never_join_two_candidates(mesh):

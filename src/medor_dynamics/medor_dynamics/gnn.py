@@ -89,7 +89,18 @@ class InteractionBlock(nn.Module):
         self.node_mlp = mlp(2 * h, h, h, config.mlp_layers)
 
     def forward(self, nodes, edges, senders, receivers):
-        edges = edges + self.edge_mlp(torch.cat([edges, nodes[senders], nodes[receivers]], dim=1))
+        """edge_mlp([edge, sender, receiver]) and node_mlp([node, sum of incoming edges]), residual.
+
+        The edge MLP's first layer is applied by parts: its sender and receiver columns multiply the
+        (K N) node latents once and the products are gathered per edge, which is the same sum as
+        multiplying the concatenated (E, 3 h) input, for a third of the first layer's work (there
+        are ~6 edges per node) and no (E, 3 h) copy."""
+        first = self.edge_mlp[0]
+        h = nodes.shape[1]
+        w_edge, w_sender, w_receiver = first.weight.split(h, dim=1)
+        by_sender, by_receiver = nn.functional.linear(nodes, torch.cat([w_sender, w_receiver])).split(h, dim=1)
+        hidden = nn.functional.linear(edges, w_edge, first.bias) + by_sender[senders] + by_receiver[receivers]
+        edges = edges + self.edge_mlp[1:](hidden)
         aggregated = torch.zeros_like(nodes).index_add_(0, receivers, edges)
         nodes = nodes + self.node_mlp(torch.cat([nodes, aggregated], dim=1))
         return nodes, edges
