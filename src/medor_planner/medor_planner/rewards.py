@@ -30,6 +30,9 @@ def batched_coverage(positions: np.ndarray, radius: float = COVERAGE_RADIUS_M, c
     reach = cells_per_radius + 1
     offsets = torch.stack(torch.meshgrid(torch.arange(-reach, reach + 1), torch.arange(-reach, reach + 1),
                                          indexing="ij"), dim=-1).reshape(-1, 2)
+    # keep the offsets whose cell centre can lie within the radius of some point of the base cell
+    nearest = (offsets.abs() - 0.5).clamp_min(0.0)  # centre minus point lies in (d - 0.5, d + 0.5] cells
+    offsets = offsets[(nearest ** 2).sum(dim=1) <= cells_per_radius ** 2]
     base = torch.floor((xy - origin) / cell).long()  # (K, N, 2)
     cells = base[:, :, None, :] + offsets  # (K, N, S, 2)
     centres = origin + (cells + 0.5) * cell
