@@ -2,7 +2,8 @@
 
 For K candidates on a planning mesh of a Trousers garment (about 280 vertices): wall seconds of the
 rollouts (10 pull + 6 settle model steps) per model and dtype, and of one planning decision
-(sampling + rollouts + scoring). The GNN is the full (paper) config with untrained weights: speed
+(sampling + rollouts + scoring). The GNN is the full (paper) config (``--gnn-config cpu``: the shipped
+size) with untrained weights: speed
 does not depend on them. With ``--data`` (a medor-collect directory) it also prints the prediction
 error against the simulator on the recorded pick-and-places: GNN (``--checkpoint``), XPBD and
 "no motion".
@@ -46,6 +47,7 @@ def main() -> None:
     parser.add_argument("--dtypes", nargs="+", default=["float32", "bfloat16"])
     parser.add_argument("--devices", nargs="+", default=["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
+    parser.add_argument("--gnn-config", default="full", choices=sorted(CONFIGS), help="GNN size for the speed table")
     parser.add_argument("--data", help="medor-collect directory for the prediction-error comparison")
     parser.add_argument("--checkpoint", help="GNN model.pt for the prediction-error comparison")
     args = parser.parse_args()
@@ -56,7 +58,7 @@ def main() -> None:
     print("| model | device | dtype | K | rollouts s | decision s |\n|---|---|---|---|---|---|")
     for device in args.devices:
         for name in args.models:
-            model = XpbdModel() if name == "xpbd" else GnnDynamics(CONFIGS["full"]).eval().to(device)
+            model = XpbdModel() if name == "xpbd" else GnnDynamics(CONFIGS[args.gnn_config]).eval().to(device)
             for dtype in args.dtypes:
                 if name == "xpbd" and dtype == "bfloat16":
                     continue  # position-based constraints need float32 precision
@@ -71,13 +73,15 @@ def main() -> None:
                     decision = time.perf_counter() - begin
                     print(f"| {name} | {device} | {dtype} | {k} + no-op | {rollouts:.2f} | {decision:.2f} |", flush=True)
     if args.data:
-        from medor_dynamics.train import load_records, validation_error
+        from medor_dynamics.train import TrainConfig, load_records, split_records, validation_error
 
-        records = load_records(args.data)
+        records, _ = split_records(load_records(args.data), TrainConfig.validation_fraction)  # held out in training
         models = {"xpbd": XpbdModel()}
         if args.checkpoint:
             models["gnn"] = load_checkpoint(args.checkpoint)
-        print("\n| model | final mean vertex error (mm) | no motion (mm) |\n|---|---|---|")
+        actions = sum(len(r.actions) for r in records)
+        print(f"\nheld-out pick-and-places: {actions} of {len(records)} trajectories")
+        print("| model | final mean vertex error (mm) | no motion (mm) |\n|---|---|---|")
         for name, model in models.items():
             error, still = validation_error(model, records)
             print(f"| {name} | {1000 * error:.1f} | {1000 * still:.1f} |")

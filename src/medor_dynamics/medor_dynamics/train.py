@@ -83,6 +83,13 @@ def load_records(directory: str | Path) -> list[MeshRecord]:
     return records
 
 
+def split_records(records: list[MeshRecord], validation_fraction: float) -> tuple[list[MeshRecord], list[MeshRecord]]:
+    """(validation, training): the first ``validation_fraction`` of the trajectories are held out
+    (at least one; with a single trajectory it serves as both)."""
+    split = max(1, int(round(len(records) * validation_fraction))) if len(records) > 1 else 0
+    return records[:split] or records, records[split:] or records
+
+
 def sample_batch(record: MeshRecord, history: int, size: int, rng: np.random.Generator):
     """(B, H + 1, M, 3) history, (B, M, 3) next positions, (B,) picked, (B, 3) picker (NaN: released)."""
     histories, targets, picked, picker = [], [], [], []
@@ -193,9 +200,7 @@ def train(data: str | Path, out: str | Path, config: TrainConfig, progress: bool
         rank, world = torch.distributed.get_rank(), torch.distributed.get_world_size()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    records = load_records(data)
-    split = max(1, int(round(len(records) * config.validation_fraction))) if len(records) > 1 else 0
-    validation, training = records[:split] or records, records[split:] or records
+    validation, training = split_records(load_records(data), config.validation_fraction)
     torch.manual_seed(config.seed)
     model = GnnDynamics(CONFIGS[config.model])
     optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
