@@ -109,6 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     from medor_core import codecs
     from medor_core.depth_strip import write_depth_strip
     from medor_core.metrics import depth_coverage, normalized_improvement_flattening
+    from medor_planner.planner_node import GOAL_QOS
 
     def coverage(frame) -> float:
         return depth_coverage(frame.depth, frame.intrinsics, 0.65)
@@ -133,7 +134,10 @@ def main(argv: list[str] | None = None) -> int:
     node.create_subscription(CameraInfo, "/camera/depth/camera_info", infos.append, 10)
     node.create_subscription(ExecutionStatusMsg, "/gripper/status",
                              lambda msg: statuses.append(codecs.execution_status_from_msg(msg)), 10)
-    node.create_subscription(PickPlace, "/medor/pick_place_goal", lambda msg: goals.append(codecs.pick_place_from_msg(msg)), 10)
+    # transient local, as the planner publishes: a goal sent before this subscription matched the
+    # planner's publisher still arrives (it was lost now and then when a plan took only seconds)
+    node.create_subscription(PickPlace, "/medor/pick_place_goal", lambda msg: goals.append(codecs.pick_place_from_msg(msg)),
+                             GOAL_QOS)
 
     def wait_for(condition, what: str) -> None:
         deadline = time.monotonic() + args.timeout

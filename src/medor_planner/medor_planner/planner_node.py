@@ -27,6 +27,7 @@ from medor_msgs.srv import PredictRollouts
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile
 from sensor_msgs.msg import CameraInfo
 from visualization_msgs.msg import Marker, MarkerArray
 
@@ -35,6 +36,9 @@ from medor_core.camera import PinholeCamera, top_down_pose
 from medor_core.types import InvalidDataError
 from medor_planner.planner import Plan, PlannerConfig, best_plan, rollout_request
 from medor_planner.sampler import SamplerConfig, sample_actions
+
+#: QoS of /medor/pick_place_goal: the last 10 goals, kept for subscribers that match late.
+GOAL_QOS = QoSProfile(depth=10, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 _PARAMETERS = {
     "mesh_topic": ("/medor/mesh", "mesh to plan on: /medor/mesh, or /sim/cloth_state for oracle perception"),
@@ -74,7 +78,9 @@ class PlannerNode(Node):
         self.create_subscription(ClothMeshMsg, value("mesh_topic"), self.on_mesh, 1)
         self.create_subscription(CameraInfo, "/camera/depth/camera_info", self.on_camera_info, 1)
         self.create_subscription(ExecutionStatusMsg, "/gripper/status", self.on_status, 10)
-        self.goal_pub = self.create_publisher(PickPlace, "/medor/pick_place_goal", 10)
+        # transient local: a watcher or recorder that matches late still gets the last goals (the
+        # executor subscribes volatile, so it never runs an old goal again)
+        self.goal_pub = self.create_publisher(PickPlace, "/medor/pick_place_goal", GOAL_QOS)
         self.marker_pub = self.create_publisher(MarkerArray, "/medor/markers", 10)
         self.dynamics = self.create_client(PredictRollouts, "/medor/predict_rollouts")
         self.create_timer(0.5, self.check_timeout)
