@@ -2,8 +2,8 @@
 medor-graph) close the loop on a folded-in-half square sheet: the planner's best of 500 candidate
 pick-and-places, executed by the simulator, uncovers part of the folded half.
 
-Measured NI after one action with K = 500: +0.11 to +0.21 over 5 runs; with K = 100 it is
--0.03 to +0.03, so the bar below fails when the planner ranks candidates no better than a small
+Measured NI after one action with K = 500: +0.11 to +0.21 over 8 runs; with K = 100 it is
+-0.16 to +0.03, so the bar below fails when the planner ranks candidates no better than a small
 random sample would.
 """
 
