@@ -27,7 +27,7 @@ def batched_coverage(positions: np.ndarray, radius: float = COVERAGE_RADIUS_M, c
     cell = radius / cells_per_radius
     origin = xy.reshape(-1, 2).min(dim=0).values - radius - cell
     size = torch.ceil((xy.reshape(-1, 2).max(dim=0).values + radius + cell - origin) / cell).long() + 1
-    reach = cells_per_radius + 1
+    reach = cells_per_radius  # a cell further away has its centre beyond the radius of any point of the base cell
     offsets = torch.stack(torch.meshgrid(torch.arange(-reach, reach + 1), torch.arange(-reach, reach + 1),
                                          indexing="ij"), dim=-1).reshape(-1, 2)
     # keep the offsets whose cell centre can lie within the radius of some point of the base cell
