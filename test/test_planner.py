@@ -55,6 +55,16 @@ def test_batched_coverage_agrees_with_the_exact_metric():
     np.testing.assert_allclose(batched_coverage(meshes, chunk=4), batched_coverage(meshes), rtol=0.01)
 
 
+def test_batched_coverage_counts_only_the_workspace_when_asked():
+    side = np.linspace(-0.1, 0.1, 21)
+    sheet = np.stack(np.meshgrid(side, side, [0.0], indexing="ij"), axis=-1).reshape(-1, 3)
+    half_out = sheet + [0.25, 0.0, 0.0]  # x from 0.15 to 0.35: half beyond 0.25
+    whole, clipped = batched_coverage(np.stack([half_out, half_out]), half_extent=None)[0], \
+        batched_coverage(np.stack([half_out]), half_extent=0.25)[0]
+    np.testing.assert_allclose(clipped / whole, (0.25 - 0.14) / (0.36 - 0.14), rtol=0.03)
+    np.testing.assert_allclose(batched_coverage(sheet[None], half_extent=0.25), batched_coverage(sheet[None]))
+
+
 def test_flattening_reward_prefers_the_flat_sheet_to_the_folded_one():
     sheet = flat_sheet(9, 0.16)
     rewards = score(np.stack([folded(sheet), sheet.positions]), "flattening", sheet, PlannerConfig())

@@ -31,6 +31,7 @@ class PlannerConfig:
     task: str = "flattening"
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
     coverage_radius: float = COVERAGE_RADIUS_M
+    workspace_half_extent: float = 0.265  # m: flattening counts coverage inside the 0.53 m workspace only
 
 
 @dataclass(frozen=True, eq=False)
@@ -56,7 +57,7 @@ def canonical_goals(mesh: ClothMesh) -> np.ndarray:
 def score(final_positions: np.ndarray, task: str, mesh: ClothMesh, config: PlannerConfig) -> np.ndarray:
     """(K,) rewards of (K, N, 3) predicted final meshes."""
     if task == "flattening":
-        return batched_coverage(final_positions, config.coverage_radius)
+        return batched_coverage(final_positions, config.coverage_radius, half_extent=config.workspace_half_extent)
     if task == "canonicalization":
         return canonicalization_reward(final_positions, canonical_goals(mesh))
     raise InvalidDataError(f"task: {task!r} is not flattening or canonicalization")

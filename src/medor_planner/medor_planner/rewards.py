@@ -1,7 +1,8 @@
 """Rewards of predicted final meshes, batched over K candidates (DESIGN.md section 9).
 
 - flattening: the covered table area of the predicted vertices, each a disc of radius 0.01 m
-  (reference code). Rasterised for all K at once on a grid of ``radius / cells_per_radius`` cells
+  (reference code), counted inside the workspace only (the planner's choice: cloth pushed beyond
+  the 0.53 m workspace leaves the camera's view and the gripper's reach). Rasterised for all K at once on a grid of ``radius / cells_per_radius`` cells
   (torch, on a disc stencil); ``medor_core.metrics.coverage`` is the exact one-mesh version, which
   this agrees with within ~2% at the default 4 cells per radius (tests).
 - canonicalization: minus the minimum over the goal set of the mean per-vertex distance.
@@ -16,11 +17,12 @@ from medor_core.metrics import COVERAGE_RADIUS_M
 
 
 def batched_coverage(positions: np.ndarray, radius: float = COVERAGE_RADIUS_M, cells_per_radius: int = 4,
-                     chunk: int = 32) -> np.ndarray:
-    """(K,) float64 covered area in m^2 of (K, N, 3) positions (x, y used), ``chunk`` meshes at a time."""
+                     chunk: int = 32, half_extent: float | None = None) -> np.ndarray:
+    """(K,) float64 covered area in m^2 of (K, N, 3) positions (x, y used), ``chunk`` meshes at a time;
+    with ``half_extent``, only the area inside the square |x|, |y| <= half_extent counts."""
     positions = np.asarray(positions)
     if len(positions) > chunk:
-        return np.concatenate([batched_coverage(positions[i:i + chunk], radius, cells_per_radius, chunk)
+        return np.concatenate([batched_coverage(positions[i:i + chunk], radius, cells_per_radius, chunk, half_extent)
                                for i in range(0, len(positions), chunk)])
     xy = torch.as_tensor(positions[..., :2], dtype=torch.float64)
     k = xy.shape[0]
@@ -37,6 +39,8 @@ def batched_coverage(positions: np.ndarray, radius: float = COVERAGE_RADIUS_M, c
     cells = base[:, :, None, :] + offsets  # (K, N, S, 2)
     centres = origin + (cells + 0.5) * cell
     inside = ((centres - xy[:, :, None, :]) ** 2).sum(-1) <= radius * radius
+    if half_extent is not None:
+        inside &= (centres.abs() <= half_extent).all(dim=-1)
     candidate = torch.arange(k)[:, None, None].expand_as(inside)
     flat = (candidate[inside] * size[0] + cells[..., 0][inside]) * size[1] + cells[..., 1][inside]
     covered = torch.zeros(k * int(size[0]) * int(size[1]), dtype=torch.bool)
