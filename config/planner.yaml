@@ -9,5 +9,6 @@ planner_node:
     model: xpbd                  # in-process model: xpbd | gnn
     checkpoint: ""
     service_timeout_s: 120.0
+    gripper_timeout_s: 300.0     # plan again when a goal has had no /gripper/status this long
     camera_height: 0.65
     max_actions: 0               # 0 = keep planning

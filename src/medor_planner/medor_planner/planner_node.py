@@ -6,8 +6,8 @@ perception) and /camera/depth/camera_info; for a mesh newer than the last finish
 the rollout engine in-process when ``in_process`` is true), publishes the best on
 /medor/pick_place_goal with RViz markers on /medor/markers (the pick-place arrow, the predicted
 final mesh), and waits for its final /gripper/status before planning again. A dynamics service
-that does not answer within ``service_timeout_s`` is logged as an error and planning restarts on
-the next mesh.
+that does not answer within ``service_timeout_s``, or a goal that hears no /gripper/status for
+``gripper_timeout_s``, is logged as an error and planning restarts on the next mesh.
 
 Run: ``python -m medor_planner.planner_node --ros-args --params-file config/planner.yaml``
 """
@@ -49,6 +49,7 @@ _PARAMETERS = {
     "model": ("xpbd", "in-process model: xpbd or gnn"),
     "checkpoint": ("", "in-process gnn checkpoint"),
     "service_timeout_s": (120.0, "give up on a dynamics answer after this long"),
+    "gripper_timeout_s": (300.0, "plan again when a goal has had no /gripper/status for this long"),
     "camera_height": (0.65, "camera height above the table, m (the optical frame looks straight down)"),
     "max_actions": (0, "stop planning after this many goals (0 = never)"),
 }
@@ -65,6 +66,7 @@ class PlannerNode(Node):
         self.config = PlannerConfig(task=value("task"), sampler=SamplerConfig(num_candidates=value("num_candidates")))
         self.rng = np.random.default_rng(value("seed"))
         self.timeout = value("service_timeout_s")
+        self.gripper_timeout = value("gripper_timeout_s")
         self.max_actions = value("max_actions")
         self.camera_height = value("camera_height")
         self.local_predict = None
@@ -75,6 +77,7 @@ class PlannerNode(Node):
         self.camera: PinholeCamera | None = None
         self.state, self.pending, self.goal_id = IDLE, None, ""
         self.actions_sent, self.ready_after_ns = 0, 0
+        self.goal_heard_at = 0.0  # monotonic time of the goal, or of its latest status
         self.create_subscription(ClothMeshMsg, value("mesh_topic"), self.on_mesh, 1)
         self.create_subscription(CameraInfo, "/camera/depth/camera_info", self.on_camera_info, 1)
         self.create_subscription(ExecutionStatusMsg, "/gripper/status", self.on_status, 10)
@@ -136,6 +139,7 @@ class PlannerNode(Node):
         self.goal_pub.publish(codecs.pick_place_to_msg(action))
         self.marker_pub.publish(self.markers(chosen, mesh.frame_id))
         self.goal_id, self.state = action.goal_id, WAITING_GRIPPER
+        self.goal_heard_at = time.monotonic()
         self.actions_sent += 1
         self.get_logger().info(f"goal {action.goal_id}: pick {np.round(action.pick, 3)} place "
                                f"{np.round(action.place, 3)}, predicted reward {chosen.reward:.4f} "
@@ -147,6 +151,8 @@ class PlannerNode(Node):
         except InvalidDataError as error:
             self.get_logger().warning(f"dropped a status: {error}")
             return
+        if self.state == WAITING_GRIPPER and status.goal_id == self.goal_id:
+            self.goal_heard_at = time.monotonic()
         if self.state == WAITING_GRIPPER and status.goal_id == self.goal_id and status.is_final:
             self.ready_after_ns = status.stamp_ns
             done = self.max_actions and self.actions_sent >= self.max_actions
@@ -158,6 +164,11 @@ class PlannerNode(Node):
             self.get_logger().error(f"/medor/predict_rollouts did not answer within {self.timeout} s; "
                                     "planning again on the next mesh")
             self.pending, self.state = None, IDLE
+        if self.state == WAITING_GRIPPER and time.monotonic() - self.goal_heard_at > self.gripper_timeout:
+            self.get_logger().error(f"goal {self.goal_id}: no /gripper/status for {self.gripper_timeout} s "
+                                    "(no executor, or the goal was lost); planning again on the next mesh")
+            self.actions_sent -= 1  # it never ran
+            self.state = IDLE
 
     def markers(self, chosen: Plan, frame_id: str) -> MarkerArray:
         arrow = Marker(ns="medor_action", id=0, type=Marker.ARROW, action=Marker.ADD)
