@@ -18,8 +18,9 @@ Defaults were chosen against the simulator: on 8 recorded Trousers pick-and-plac
 resolution 0.025) a grid over friction, damping and bending compliance gave a final mean vertex
 error of 64 mm at these values (no motion: 92 mm; stiffer, less damped values: 83 mm). Softer
 bending (compliance 0.01) predicts better (54 mm) but leaves pulled sheets 9% stretched after the
-settle, beyond the 5% the tests allow. On the dynamics data's held-out actions (data/dynamics-cpu,
-30 pick-and-places, "no motion" 68 mm): 4 substeps x 5 iterations (the default) 44.5 mm, 4 x 6
+settle, beyond the 5% the tests allow. On 30 recorded pick-and-places of the dynamics data (the
+last 6 trajectories of data/dynamics-cpu as collected before the top-layer grasp rule, "no motion"
+68 mm): 4 substeps x 5 iterations (the default) 44.5 mm, 4 x 6
 44.8 mm (1.2x the time), 4 x 4 45.0 mm (but a pulled sheet stays 8.6% stretched), 3 x 4 47.5 mm,
 2 x 6 49.2 mm, 1 x 8 53.1 mm.
 
