@@ -3,6 +3,7 @@ does not answer in time, and plans again when a goal hears nothing from the grip
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 import time
@@ -49,8 +50,7 @@ def harness(ros_context):
     def feed():
         stamp = node.get_clock().now().nanoseconds
         info_pub.publish(codecs.camera_info_to_msg(camera.intrinsics, "camera_depth_optical_frame", stamp))
-        mesh_pub.publish(codecs.cloth_mesh_to_msg(type(sheet)(positions=sheet.positions, faces=sheet.faces,
-                                                              rest_positions=sheet.rest_positions, stamp_ns=stamp)))
+        mesh_pub.publish(codecs.cloth_mesh_to_msg(dataclasses.replace(sheet, stamp_ns=stamp)))
 
     node.create_timer(0.5, feed)
     yield node, executor, goals, logs

@@ -151,9 +151,10 @@ class PlannerNode(Node):
         except InvalidDataError as error:
             self.get_logger().warning(f"dropped a status: {error}")
             return
-        if self.state == WAITING_GRIPPER and status.goal_id == self.goal_id:
-            self.goal_heard_at = time.monotonic()
-        if self.state == WAITING_GRIPPER and status.goal_id == self.goal_id and status.is_final:
+        if self.state != WAITING_GRIPPER or status.goal_id != self.goal_id:
+            return
+        self.goal_heard_at = time.monotonic()
+        if status.is_final:
             self.ready_after_ns = status.stamp_ns
             done = self.max_actions and self.actions_sent >= self.max_actions
             self.state = DONE if done else IDLE
