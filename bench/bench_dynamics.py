@@ -8,7 +8,12 @@ does not depend on them. With ``--data`` (a medor-collect directory) it also pri
 error against the simulator on the recorded pick-and-places: GNN (``--checkpoint``), XPBD and
 "no motion".
 
-Usage: ``.venv/bin/python bench/bench_dynamics.py [--ks 50 500] [--dtypes float32 bfloat16] [--data DIR]``
+``--compile`` runs the GNN through torch.compile (compiled before timing; the compile time is
+printed) and ``--chunk-size`` sets the candidates per batch (16 is fastest for the compiled GNN on
+a 2-core CPU, whose caches larger batches spill).
+
+Usage: ``.venv/bin/python bench/bench_dynamics.py [--ks 50 500] [--dtypes float32 bfloat16] [--compile]
+[--chunk-size 10] [--data DIR]``
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ import torch
 from medor_core.camera import PinholeCamera
 from medor_core.types import ClothMesh
 from medor_dynamics.gnn import CONFIGS, GnnDynamics, load_checkpoint
-from medor_dynamics.rollout import RolloutConfig, predict
+from medor_dynamics.rollout import RolloutConfig, predict, warm_up
 from medor_dynamics.xpbd import XpbdModel
 from medor_planner.planner import PlannerConfig, plan
 from medor_planner.sampler import SamplerConfig
@@ -48,21 +53,31 @@ def main() -> None:
     parser.add_argument("--devices", nargs="+", default=["cpu"] + (["cuda"] if torch.cuda.is_available() else []))
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--gnn-config", default="full", choices=sorted(CONFIGS), help="GNN size for the speed table")
+    parser.add_argument("--compile", action="store_true", help="GNN through torch.compile")
+    parser.add_argument("--chunk-size", type=int, default=RolloutConfig.chunk_size, help="candidates per batch")
     parser.add_argument("--data", help="medor-collect directory for the prediction-error comparison")
     parser.add_argument("--checkpoint", help="GNN model.pt for the prediction-error comparison")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     mesh = planning_mesh("Trousers", 0)
     camera = PinholeCamera.top_down()
-    print(f"planning mesh: {mesh.num_vertices} vertices, {mesh.num_faces} faces; torch threads {args.threads}")
+    print(f"planning mesh: {mesh.num_vertices} vertices, {mesh.num_faces} faces; torch threads {args.threads}; "
+          f"GNN config {args.gnn_config}{', compiled' if args.compile else ''}; chunk size {args.chunk_size}")
     print("| model | device | dtype | K | rollouts s | decision s |\n|---|---|---|---|---|---|")
     for device in args.devices:
         for name in args.models:
             model = XpbdModel() if name == "xpbd" else GnnDynamics(CONFIGS[args.gnn_config]).eval().to(device)
+            if name == "gnn" and args.compile:
+                model.enable_compile()
             for dtype in args.dtypes:
                 if name == "xpbd" and dtype == "bfloat16":
                     continue  # position-based constraints need float32 precision
-                config = RolloutConfig(device=device, dtype=dtype)
+                config = RolloutConfig(device=device, dtype=dtype, chunk_size=args.chunk_size)
+                if name == "gnn" and args.compile:
+                    begin = time.perf_counter()
+                    with torch.no_grad():
+                        warm_up(model, config)
+                    print(f"(compiled the GNN for {dtype} in {time.perf_counter() - begin:.1f} s)", flush=True)
                 for k in args.ks:
                     sampler = SamplerConfig(num_candidates=k)
                     request = rollout_request(mesh, sample_actions(mesh, camera, np.random.default_rng(0), sampler))

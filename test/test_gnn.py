@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from medor_core.types import ClothMesh, RolloutRequest
-from medor_dynamics.gnn import CONFIGS, GnnDynamics, InteractionBlock, load_checkpoint, save_checkpoint
+from medor_dynamics.gnn import CONFIGS, GnnDynamics, InteractionBlock, edge_index, load_checkpoint, save_checkpoint
 from medor_dynamics.graph import mesh_graph
 from medor_dynamics.rollout import RolloutConfig, predict, rollout
 from medor_sim_bridge.garments import downsample, make_garment
@@ -46,14 +46,43 @@ def test_forward_gives_one_acceleration_per_node_and_gradients_flow(mesh):
 def test_an_interaction_block_is_the_mlp_of_the_concatenated_edge_input():
     block = InteractionBlock(CONFIGS["tiny"])
     torch.manual_seed(0)
-    nodes, edges = torch.randn(12, 16), torch.randn(30, 16)
+    nodes, edges = torch.randn(13, 16), torch.randn(30, 16)  # node 12 has no edges
     senders, receivers = torch.randint(0, 12, (30,)), torch.randint(0, 12, (30,))
     expected_edges = edges + block.edge_mlp(torch.cat([edges, nodes[senders], nodes[receivers]], dim=1))
     aggregated = torch.zeros_like(nodes).index_add_(0, receivers, expected_edges)
     expected_nodes = nodes + block.node_mlp(torch.cat([nodes, aggregated], dim=1))
-    got_nodes, got_edges = block(nodes, edges, senders, receivers)
+    got_nodes, got_edges = block(nodes, edges, edge_index(senders, receivers, 13))
     torch.testing.assert_close(got_edges, expected_edges)
     torch.testing.assert_close(got_nodes, expected_nodes)
+
+
+def test_rollout_steps_run_the_trained_network_in_float32_and_close_to_it_in_bfloat16(mesh):
+    model = GnnDynamics(CONFIGS["tiny"]).eval()
+    for parameter in model.parameters():  # weights large enough for the dtype to show
+        torch.nn.init.normal_(parameter, std=0.3)
+    graph, constants, history = batch_inputs(model, mesh)
+    picked, picker = torch.tensor([0, 5, 9]), history[:, -1, [0, 5, 9]].diagonal().T + 0.01
+    with torch.no_grad():
+        inputs = model.features(history, picked, constants)
+        expected = model.output_normalizer.inverse(model(inputs))
+        full = model.step(history, picked, picker, constants)
+        half = model.step(history, picked, picker, {**constants, "dtype": torch.bfloat16})
+    velocity = (history[:, -1] - history[:, -2]) / model.dt + expected.reshape(full.shape) * model.dt
+    free = torch.ones(full.shape[:2], dtype=torch.bool)
+    free[torch.arange(3), picked] = False
+    torch.testing.assert_close(full[free], (history[:, -1] + velocity * model.dt)[free])
+    step = (full - history[:, -1]).norm(dim=-1)[free]
+    assert ((half - full).norm(dim=-1)[free] < 0.05 * step.mean() + 1e-5).float().mean() > 0.95
+    assert len(model._inference_cache) == 1  # the bfloat16 copy; float32 used the model itself
+
+
+def test_the_bfloat16_copy_follows_weight_updates(mesh):
+    model = GnnDynamics(CONFIGS["tiny"]).eval()
+    bf16 = model.inference_network(torch.bfloat16)
+    assert model.inference_network(torch.bfloat16) is bf16
+    with torch.no_grad():
+        model.decoder[-1].bias.add_(1.0)  # as an optimiser step does
+    assert model.inference_network(torch.bfloat16) is not bf16
 
 
 def test_edges_never_join_two_candidates(mesh):
@@ -128,3 +157,25 @@ def test_the_shipped_cpu_model_loads_and_predicts(mesh):
     final = rollout(model, mesh, mesh.positions[:2], mesh.positions[:2] + 0.03,
                     config=RolloutConfig(pull_steps=2, settle_steps=1))
     assert final.shape == (2, mesh.num_vertices, 3) and np.isfinite(final).all()
+
+
+def test_a_compiled_model_warms_up_on_both_graph_sizes_and_matches_eager(mesh):
+    from torch._dynamo.utils import counters
+
+    from medor_dynamics.rollout import warm_up
+
+    eager = GnnDynamics(CONFIGS["tiny"]).eval()
+    compiled = GnnDynamics(CONFIGS["tiny"]).eval()
+    compiled.load_state_dict(eager.state_dict())
+    compiled.enable_compile()
+    torch._dynamo.reset()
+    warm_up(compiled)
+    graphs = counters["stats"]["unique_graphs"]
+    assert graphs == 2, "the warm-up compiles the graphs of fewer and more than 32766 edges"
+    rng = np.random.default_rng(1)
+    for k in (1, 7):
+        picks = mesh.positions[rng.integers(0, mesh.num_vertices, k)]
+        config = RolloutConfig(pull_steps=2, settle_steps=1)
+        np.testing.assert_allclose(rollout(compiled, mesh, picks, picks + 0.03, config=config),
+                                   rollout(eager, mesh, picks, picks + 0.03, config=config), atol=1e-5)
+    assert counters["stats"]["unique_graphs"] == graphs, "no compiling after the warm-up"

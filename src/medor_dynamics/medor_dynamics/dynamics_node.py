@@ -11,6 +11,7 @@ Run: ``python -m medor_dynamics.dynamics_node --ros-args --params-file config/dy
 from __future__ import annotations
 
 import sys
+import time
 
 import rclpy
 import torch
@@ -34,6 +35,7 @@ _PARAMETERS = {
     "settle_steps": (6, "default model steps after the release (reference code)"),
     "max_actions": (2048, "larger requests are refused"),
     "torch_threads": (1, "torch CPU threads"),
+    "compile": (False, "gnn only: run it through torch.compile (compiled at start-up, ~40 s on 2 cores)"),
 }
 
 
@@ -44,10 +46,14 @@ class DynamicsNode(Node):
             self.declare_parameter(name, default, ParameterDescriptor(description=description))
         value = lambda name: self.get_parameter(name).value  # noqa: E731
         torch.set_num_threads(value("torch_threads"))
-        model = make_model(value("model"), value("checkpoint"), value("device"))
+        model = make_model(value("model"), value("checkpoint"), value("device"), value("compile"))
         config = RolloutConfig(pull_steps=value("pull_steps"), settle_steps=value("settle_steps"),
                                chunk_size=value("chunk_size"), device=value("device"), dtype=value("dtype"))
         self.predictor = RolloutPredictor(model, config, PredictorLimits(max_actions=value("max_actions")))
+        if value("compile"):
+            begin = time.perf_counter()
+            self.predictor.warm_up()
+            self.get_logger().info(f"compiled the {value('model')} model in {time.perf_counter() - begin:.1f} s")
         self.create_service(PredictRollouts, "/medor/predict_rollouts", self.on_request)
         self.get_logger().info(f"serving /medor/predict_rollouts with model {value('model')} on {value('device')}")
 

@@ -10,6 +10,10 @@ over ``dt`` = 0.05 s, and the picked node follows the picker kinematically (Algo
 Input and output normalisation statistics are buffers of the model, so they travel in its
 checkpoint.
 
+Rollouts (``step``) run the network in the rollout dtype with weights of that dtype (pure bfloat16,
+not autocast), and through ``torch.compile`` after ``enable_compile()``: on a 2-core CPU the
+element-wise work around the matrix products costs as much as the products, and inductor fuses it.
+
 Configs: ``full`` (the paper's sizes), ``cpu`` (64 units, 2 hidden layers, 5 message-passing steps:
 the CPU-sized model under models/) and ``tiny`` (same code path, for tests).
 """
@@ -88,22 +92,49 @@ class InteractionBlock(nn.Module):
         self.edge_mlp = mlp(3 * h, h, h, config.mlp_layers)
         self.node_mlp = mlp(2 * h, h, h, config.mlp_layers)
 
-    def forward(self, nodes, edges, senders, receivers):
+    def forward(self, nodes: torch.Tensor, edges: torch.Tensor, index: "EdgeIndex"):
         """edge_mlp([edge, sender, receiver]) and node_mlp([node, sum of incoming edges]), residual.
 
         The edge MLP's first layer is applied by parts: its sender and receiver columns multiply the
-        (K N) node latents once and the products are gathered per edge, which is the same sum as
-        multiplying the concatenated (E, 3 h) input, for a third of the first layer's work (there
-        are ~6 edges per node) and no (E, 3 h) copy."""
+        (K N) node latents once, and each edge sums the two products it needs with one
+        ``embedding_bag`` (a fused gather-sum); that is the same sum as multiplying the concatenated
+        (E, 3 h) input, for a third of the first layer's work (there are ~6 edges per node) and no
+        (E, 3 h) copy. The incoming edges are summed with ``embedding_bag`` too, over the edges sorted
+        by receiver: on CPU both are several times faster than indexing and ``index_add_``."""
         first = self.edge_mlp[0]
         h = nodes.shape[1]
         w_edge, w_sender, w_receiver = first.weight.split(h, dim=1)
-        by_sender, by_receiver = nn.functional.linear(nodes, torch.cat([w_sender, w_receiver])).split(h, dim=1)
-        hidden = nn.functional.linear(edges, w_edge, first.bias) + by_sender[senders] + by_receiver[receivers]
+        by_node = nn.functional.linear(nodes, torch.cat([w_sender, w_receiver])).reshape(-1, h)  # (2 K N, h)
+        endpoints = nn.functional.embedding_bag(index.endpoints, by_node, index.pairs, mode="sum")
+        hidden = nn.functional.linear(edges, w_edge, first.bias) + endpoints
         edges = edges + self.edge_mlp[1:](hidden)
-        aggregated = torch.zeros_like(nodes).index_add_(0, receivers, edges)
+        aggregated = nn.functional.embedding_bag(index.by_receiver, edges, index.receiver_starts, mode="sum")
         nodes = nodes + self.node_mlp(torch.cat([nodes, aggregated], dim=1))
         return nodes, edges
+
+
+@dataclass(frozen=True, eq=False)
+class EdgeIndex:
+    """The index tensors every message-passing step of one forward pass shares (``edge_index``).
+
+    endpoints: (2 E,) rows of the (2 K N, h) sender/receiver products, 2 s and 2 r + 1 per edge;
+    pairs: (E,) start of each edge's two rows in ``endpoints``; by_receiver: (E,) edge numbers
+    sorted by receiver; receiver_starts: (K N,) start of each node's incoming edges in
+    ``by_receiver`` (a node without any gets an empty bag, i.e. zeros)."""
+
+    endpoints: torch.Tensor
+    pairs: torch.Tensor
+    by_receiver: torch.Tensor
+    receiver_starts: torch.Tensor
+
+
+def edge_index(senders: torch.Tensor, receivers: torch.Tensor, num_nodes: int) -> EdgeIndex:
+    endpoints = torch.stack([2 * senders, 2 * receivers + 1], dim=1).reshape(-1)
+    pairs = torch.arange(0, len(endpoints), 2, device=senders.device)
+    by_receiver = torch.argsort(receivers, stable=True)
+    incoming = torch.zeros(num_nodes, dtype=torch.int64, device=senders.device)
+    incoming.index_add_(0, receivers, torch.ones_like(receivers))
+    return EdgeIndex(endpoints, pairs, by_receiver, torch.cumsum(incoming, 0) - incoming)
 
 
 @dataclass(frozen=True, eq=False)
@@ -129,6 +160,33 @@ class GnnDynamics(nn.Module):
         self.node_normalizer = Normalizer(config.node_features)
         self.edge_normalizer = Normalizer(config.edge_features)
         self.output_normalizer = Normalizer(3)
+        self.compile_inference = False  # set by enable_compile()
+        self._inference_cache: dict = {}  # a plain dict, so not a submodule: see inference_network
+
+    def enable_compile(self) -> None:
+        """Run rollouts through ``torch.compile`` (inductor; fuses the element-wise work around the
+        matrix products, which dominates on CPU). The first step compiles, about 40 s on 2 cores;
+        shapes are dynamic, so other K and edge counts do not compile again."""
+        self.compile_inference = True
+        self._inference_cache.clear()
+
+    def inference_network(self, dtype: torch.dtype):
+        """``network`` for rollouts in ``dtype``: this model's own in float32, otherwise a copy with
+        its weights cast to ``dtype`` (pure bfloat16 instead of autocast: no casts around each layer),
+        compiled after ``enable_compile``. The copy is rebuilt whenever the weights change (training
+        validates with rollouts between optimiser steps), which their versions tell."""
+        parameters = tuple(self.parameters())
+        if dtype == parameters[0].dtype and not self.compile_inference:
+            return self.network
+        key = (dtype, tuple((p.data_ptr(), p._version) for p in parameters))
+        if key not in self._inference_cache:
+            copy = GnnDynamics(self.config).to(parameters[0].device)
+            copy.load_state_dict(self.state_dict())
+            copy = copy.to(dtype).eval()
+            network = torch.compile(copy.network, dynamic=True) if self.compile_inference else copy.network
+            self._inference_cache.clear()
+            self._inference_cache[key] = network
+        return self._inference_cache[key]
 
     # -- the rollout-engine interface (see rollout.py) -------------------------------------------
     @property
@@ -151,9 +209,10 @@ class GnnDynamics(nn.Module):
         Returns (K, N, 3) positions one model step later."""
         k, _, n, _ = history.shape
         inputs = self.features(history, picked if picker is not None else None, constants)
-        with torch.autocast(history.device.type, dtype=torch.bfloat16,
-                            enabled=constants.get("dtype") == torch.bfloat16):
-            normalized = self(inputs)
+        dtype = constants["dtype"]
+        normalized = self.inference_network(dtype)(
+            self.node_normalizer(inputs.nodes).to(dtype), self.edge_normalizer(inputs.edges).to(dtype),
+            inputs.senders, inputs.receivers)
         acceleration = self.output_normalizer.inverse(normalized.float()).reshape(k, n, 3).to(history.dtype)
         velocity = (history[:, -1] - history[:, -2]) / self.dt + acceleration * self.dt
         positions = history[:, -1] + velocity * self.dt
@@ -193,10 +252,17 @@ class GnnDynamics(nn.Module):
 
     def forward(self, inputs: GraphInputs) -> torch.Tensor:
         """Normalised acceleration (K N, 3) of a batch of raw features."""
-        nodes = self.node_encoder(self.node_normalizer(inputs.nodes))
-        edges = self.edge_encoder(self.edge_normalizer(inputs.edges))
+        return self.network(self.node_normalizer(inputs.nodes), self.edge_normalizer(inputs.edges),
+                            inputs.senders, inputs.receivers)
+
+    def network(self, nodes: torch.Tensor, edges: torch.Tensor, senders: torch.Tensor,
+                receivers: torch.Tensor) -> torch.Tensor:
+        """Encode-process-decode of normalised features: nodes (K N, node_features), edges (E,
+        edge_features), senders and receivers (E,) -> normalised acceleration (K N, 3)."""
+        index = edge_index(senders, receivers, nodes.shape[0])
+        nodes, edges = self.node_encoder(nodes), self.edge_encoder(edges)
         for block in self.processor:
-            nodes, edges = block(nodes, edges, inputs.senders, inputs.receivers)
+            nodes, edges = block(nodes, edges, index)
         return self.decoder(nodes)
 
 

@@ -2,7 +2,8 @@
 
 ``make_model("xpbd")`` needs no weights; ``make_model("gnn", checkpoint)`` loads a checkpoint of
 ``medor-train-dynamics`` (weights_only) and fails at start-up with the file and field named when it
-is missing or malformed.
+is missing or malformed; ``compile=True`` runs the GNN through torch.compile, which
+``RolloutPredictor.warm_up`` then compiles before the first request.
 """
 
 from __future__ import annotations
@@ -13,19 +14,24 @@ import torch
 
 from medor_core.types import InvalidDataError, RolloutRequest, RolloutResult
 from medor_dynamics.gnn import load_checkpoint
-from medor_dynamics.rollout import RolloutConfig, predict
+from medor_dynamics.rollout import RolloutConfig, predict, warm_up
 from medor_dynamics.xpbd import XpbdModel
 
 MODELS = ("xpbd", "gnn")
 
 
-def make_model(kind: str, checkpoint: str = "", device: str = "cpu"):
+def make_model(kind: str, checkpoint: str = "", device: str = "cpu", compile: bool = False):
     if kind == "xpbd":
+        if compile:
+            raise ValueError("compile: only model 'gnn' is compiled; use compile false with 'xpbd'")
         return XpbdModel()
     if kind == "gnn":
         if not checkpoint:
             raise ValueError("model 'gnn' needs the checkpoint parameter (a model.pt of medor-train-dynamics)")
-        return load_checkpoint(checkpoint, device)
+        model = load_checkpoint(checkpoint, device)
+        if compile:
+            model.enable_compile()
+        return model
     raise ValueError(f"model: {kind!r} is not one of {MODELS}")
 
 
@@ -52,3 +58,8 @@ class RolloutPredictor:
                                    f"{self.limits.max_vertices}")
         with torch.no_grad():
             return predict(self.model, request, self.config)
+
+    def warm_up(self) -> None:
+        """Compile (a compiled GNN) or fill the caches now, on a small grid, not in the first request."""
+        with torch.no_grad():
+            warm_up(self.model, self.config)

@@ -79,3 +79,30 @@ def predict(model, request: RolloutRequest, config: RolloutConfig = RolloutConfi
                           chunk_size=config.chunk_size, device=config.device, dtype=config.dtype)
     final = rollout(model, request.mesh, request.picks, request.places, request.pick_vertices, steps)
     return RolloutResult(final_positions=final, compute_time_s=time.perf_counter() - begin)
+
+
+def flat_grid(side: int = 12, spacing: float = 0.02) -> ClothMesh:
+    """A flat square cloth of side x side vertices ``spacing`` apart, 1 cm above the table (two
+    triangles per cell): a garment-free mesh for warming a model up."""
+    u, v = np.meshgrid(np.arange(side), np.arange(side), indexing="ij")
+    positions = np.stack([u.ravel() * spacing, v.ravel() * spacing, np.full(side * side, 0.01)], axis=1)
+    corner = (u[:-1, :-1] * side + v[:-1, :-1]).ravel()
+    faces = np.concatenate([np.stack([corner, corner + side, corner + 1], axis=1),
+                            np.stack([corner + 1, corner + side, corner + side + 1], axis=1)])
+    return ClothMesh(positions=positions.astype(np.float32), faces=faces.astype(np.int32),
+                     rest_positions=positions.astype(np.float32))
+
+
+#: Candidates of ``flat_grid`` per warm-up batch: torch.compile specialises graphs with fewer and
+#: more than 32766 edges (its 32-bit index guard), so one batch of each compiles both.
+WARM_UP_BATCHES = (2, 40)
+
+
+def warm_up(model, config: RolloutConfig = RolloutConfig()) -> None:
+    """Roll a flat grid forward once per WARM_UP_BATCHES size, one model step each, so that a
+    compiled model (``GnnDynamics.enable_compile``) compiles now rather than in the first request."""
+    grid = flat_grid()
+    for k in WARM_UP_BATCHES:
+        picks = grid.positions[np.arange(k) % grid.num_vertices]
+        steps = RolloutConfig(pull_steps=1, settle_steps=0, chunk_size=k, device=config.device, dtype=config.dtype)
+        rollout(model, grid, picks, picks + [0.02, 0.0, 0.02], config=steps)
