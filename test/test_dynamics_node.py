@@ -80,3 +80,9 @@ def test_a_missing_checkpoint_fails_at_start_up_naming_the_file(tmp_path):
     result = subprocess.run(NODE + ["-p", "model:=gnn", "-p", f"checkpoint:={missing}"], capture_output=True,
                             text=True, timeout=60)
     assert result.returncode == 2 and str(missing) in result.stderr
+
+
+def test_compile_with_the_xpbd_model_fails_at_start_up_naming_the_parameter():
+    result = subprocess.run(NODE + ["-p", "model:=xpbd", "-p", "compile:=true"], capture_output=True,
+                            text=True, timeout=60)
+    assert result.returncode == 2 and "compile: only model 'gnn'" in result.stderr

@@ -179,3 +179,13 @@ def test_a_compiled_model_warms_up_on_both_graph_sizes_and_matches_eager(mesh):
         np.testing.assert_allclose(rollout(compiled, mesh, picks, picks + 0.03, config=config),
                                    rollout(eager, mesh, picks, picks + 0.03, config=config), atol=1e-5)
     assert counters["stats"]["unique_graphs"] == graphs, "no compiling after the warm-up"
+
+
+def test_make_model_compiles_the_gnn_only_when_asked():
+    from conftest import REPO_ROOT
+
+    from medor_dynamics.predictor import make_model
+
+    checkpoint = str(REPO_ROOT / "models" / "gnn_cpu.pt")
+    assert make_model("gnn", checkpoint, compile=True).compile_inference
+    assert not make_model("gnn", checkpoint).compile_inference
