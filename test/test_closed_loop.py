@@ -28,3 +28,15 @@ def test_one_planned_pick_and_place_improves_the_coverage_of_a_folded_sheet(tmp_
     improvement = (summary["coverage"][0] - coverage_0) / (coverage_max - coverage_0)
     assert improvement > 0.05, f"NI {improvement:+.3f} after one planned pick-and-place"
     assert (tmp_path / "graph.png").stat().st_size > 10_000
+
+
+def test_medor_graph_passes_dynamics_parameters_through(tmp_path):
+    command = [sys.executable, "-m", "medor_planner.graph_runner", "--category", "Sheet", "--actions", "1",
+               "--model", "xpbd", "--out", str(tmp_path)]
+    bad = subprocess.run(command + ["--dynamics-param", "compile"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "expected NAME:=VALUE" in bad.stderr
+    # dynamics_node refuses compile with xpbd at start-up, and medor-graph reports why it stopped
+    result = subprocess.run(command + ["--dynamics-param", "compile:=true"], capture_output=True, text=True,
+                            timeout=300)
+    assert result.returncode != 0
+    assert "dynamics_node exited (2)" in result.stderr and "compile: only model 'gnn'" in result.stderr

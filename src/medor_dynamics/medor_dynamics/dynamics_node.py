@@ -1,7 +1,8 @@
 """dynamics_node: serves /medor/predict_rollouts (medor_msgs/srv/PredictRollouts).
 
 The model is chosen by the ``model`` parameter: ``xpbd`` (physics, no weights, the default) or
-``gnn`` with ``checkpoint`` (a model.pt of medor-train-dynamics). A malformed request (wrong array
+``gnn`` with ``checkpoint`` (a model.pt of medor-train-dynamics; ``compile: true`` runs it through
+torch.compile, compiled before the service starts). A malformed request (wrong array
 sizes, non-finite values, K = 0, no faces) gets ``success: false`` and the reason; the node keeps
 serving. A bad model or checkpoint fails at start-up with the file and field named.
 

@@ -88,6 +88,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--candidates", type=int, default=500)
     parser.add_argument("--model", default="xpbd", choices=("xpbd", "gnn"))
     parser.add_argument("--checkpoint", default="")
+    parser.add_argument("--dynamics-param", action="append", default=[], metavar="NAME:=VALUE",
+                        help="another dynamics_node parameter, e.g. dtype:=bfloat16 or compile:=true (repeatable)")
     parser.add_argument("--resolution", type=float, default=0.018, help="sim-mesh edge length, m")
     parser.add_argument("--move-steps", type=int, default=50)
     parser.add_argument("--settle-steps", type=int, default=30)
@@ -95,6 +97,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("runs") / "graph")
     parser.add_argument("--timeout", type=float, default=600.0, help="seconds allowed for each action")
     args = parser.parse_args(argv)
+    dynamics_params = {}
+    for item in args.dynamics_param:
+        name, separator, value = item.partition(":=")
+        if not separator or not name:
+            parser.error(f"--dynamics-param {item!r}: expected NAME:=VALUE")
+        dynamics_params[name] = value
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     args.out.mkdir(parents=True, exist_ok=True)
     log_dir = Path(tempfile.mkdtemp(prefix="medor-graph-"))
@@ -122,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
                "resolution": args.resolution, "move_steps": args.move_steps, "settle_steps": args.settle_steps},
               log_dir),
         start("dynamics_node", "medor_dynamics.dynamics_node", args.config / "dynamics.yaml",
-              {"model": args.model, "checkpoint": args.checkpoint or '""'}, log_dir),
+              {"model": args.model, "checkpoint": args.checkpoint or '""', **dynamics_params}, log_dir),
     ]
     rclpy.init()
     node = rclpy.create_node("medor_graph")
