@@ -132,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         start("dynamics_node", "medor_dynamics.dynamics_node", args.config / "dynamics.yaml",
               {"model": args.model, "checkpoint": args.checkpoint or '""', **dynamics_params}, log_dir),
     ]
-    rclpy.init()
+    rclpy.init(args=sys.argv[:1])  # NAME:=VALUE arguments are for the nodes, not ROS remaps here
     node = rclpy.create_node("medor_graph")
     executor = SingleThreadedExecutor()
     executor.add_node(node)
