@@ -10,5 +10,5 @@ dynamics_node:
     settle_steps: 6
     max_actions: 2048
     torch_threads: 1
-    compile: false       # gnn only: torch.compile at start-up (~40 s on 2 cores); with dtype bfloat16,
+    compile: false       # gnn only: torch.compile at start-up (11-35 s on 2 cores); with dtype bfloat16,
                          # chunk_size 16 and torch_threads 2 the fastest on a 2-core CPU (README)

@@ -36,7 +36,7 @@ _PARAMETERS = {
     "settle_steps": (6, "default model steps after the release (reference code)"),
     "max_actions": (2048, "larger requests are refused"),
     "torch_threads": (1, "torch CPU threads"),
-    "compile": (False, "gnn only: run it through torch.compile (compiled at start-up, ~40 s on 2 cores)"),
+    "compile": (False, "gnn only: run it through torch.compile (compiled at start-up: 11-35 s on 2 cores)"),
 }
 
 

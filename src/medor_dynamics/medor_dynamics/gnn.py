@@ -165,7 +165,8 @@ class GnnDynamics(nn.Module):
 
     def enable_compile(self) -> None:
         """Run rollouts through ``torch.compile`` (inductor; fuses the element-wise work around the
-        matrix products, which dominates on CPU). The first step compiles, about 40 s on 2 cores;
+        matrix products, which dominates on CPU). The first step compiles: 35 s for the `cpu` config on
+        2 cores the first time on a machine, 11 s once inductor has cached its kernels under /tmp;
         shapes are dynamic, so other K and edge counts do not compile again."""
         self.compile_inference = True
         self._inference_cache.clear()
