@@ -168,10 +168,10 @@ def test_a_compiled_model_warms_up_on_both_graph_sizes_and_matches_eager(mesh):
     compiled = GnnDynamics(CONFIGS["tiny"]).eval()
     compiled.load_state_dict(eager.state_dict())
     compiled.enable_compile()
-    torch._dynamo.reset()
+    before = counters["stats"]["unique_graphs"]
     warm_up(compiled)
     graphs = counters["stats"]["unique_graphs"]
-    assert graphs == 2, "the warm-up compiles the graphs of fewer and more than 32766 edges"
+    assert graphs - before == 2, "the warm-up compiles the graphs of fewer and more than 32766 edges"
     rng = np.random.default_rng(1)
     for k in (1, 7):
         picks = mesh.positions[rng.integers(0, mesh.num_vertices, k)]
