@@ -13,7 +13,7 @@ printed) and ``--chunk-size`` sets the candidates per batch (16 is fastest for t
 a 2-core CPU, whose caches larger batches spill).
 
 Usage: ``.venv/bin/python bench/bench_dynamics.py [--ks 50 500] [--dtypes float32 bfloat16] [--compile]
-[--chunk-size 10] [--data DIR]``
+[--chunk-size 16] [--data DIR]``
 """
 
 from __future__ import annotations
@@ -75,8 +75,7 @@ def main() -> None:
                 config = RolloutConfig(device=device, dtype=dtype, chunk_size=args.chunk_size)
                 if name == "gnn" and args.compile:
                     begin = time.perf_counter()
-                    with torch.no_grad():
-                        warm_up(model, config)
+                    warm_up(model, config)
                     print(f"(compiled the GNN for {dtype} in {time.perf_counter() - begin:.1f} s)", flush=True)
                 for k in args.ks:
                     sampler = SamplerConfig(num_candidates=k)

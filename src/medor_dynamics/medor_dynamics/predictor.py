@@ -61,5 +61,4 @@ class RolloutPredictor:
 
     def warm_up(self) -> None:
         """Compile (a compiled GNN) or fill the caches now, on a small grid, not in the first request."""
-        with torch.no_grad():
-            warm_up(self.model, self.config)
+        warm_up(self.model, self.config)
