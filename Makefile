@@ -4,8 +4,8 @@ PYTHON ?= python3.11
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMPS := $(VENV)/.stamps
-PYTHON_PACKAGES := medor_core medor_sim_bridge medor_perception medor_dynamics medor_planner
-MSG_SOURCES := $(wildcard src/medor_msgs/msg/*.msg src/medor_msgs/srv/*.srv) src/medor_msgs/CMakeLists.txt src/medor_msgs/package.xml
+PYTHON_PACKAGES := medor_core medor_sim_bridge medor_perception medor_dynamics medor_planner medor_bringup
+MSG_SOURCES := $(wildcard src/medor_msgs/msg/*.msg src/medor_msgs/srv/*.srv src/medor_msgs/action/*.action) src/medor_msgs/CMakeLists.txt src/medor_msgs/package.xml
 PKG_METADATA := $(foreach p,$(PYTHON_PACKAGES),src/$(p)/setup.py src/$(p)/setup.cfg src/$(p)/package.xml)
 # Tests and nodes share a 2-core machine: one torch/BLAS thread each (see README).
 export OMP_NUM_THREADS ?= 1
@@ -33,8 +33,9 @@ $(STAMPS)/interfaces: $(MSG_SOURCES) tools/build_interfaces.py $(STAMPS)/require
 	$(PY) tools/build_interfaces.py
 	touch $@
 
-$(STAMPS)/packages: $(PKG_METADATA) $(STAMPS)/interfaces
+$(STAMPS)/packages: $(PKG_METADATA) $(STAMPS)/interfaces tools/install_share.py
 	$(PY) -m pip install --disable-pip-version-check -q --no-deps --no-build-isolation $(foreach p,$(PYTHON_PACKAGES),-e src/$(p))
+	$(PY) tools/install_share.py
 	$(PY) -c "import rclpy, medor_msgs.msg, medor_core.codecs, torch, open3d, pybullet, mujoco"
 	touch $@
 

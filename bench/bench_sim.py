@@ -60,7 +60,8 @@ def run_case(backend: str, category: str, trials: int, resolution: float) -> dic
         crossed: set[int] = set()
         previous = [positions]
 
-        def on_step(current):
+        def on_step(_step, _total, _picker):
+            current = world.positions()
             crossed.update(detector.crossings(previous[0], current).tolist())
             previous[0] = current
 

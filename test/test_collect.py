@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from medor_core.camera import PinholeCamera
-from medor_sim_bridge.collect import CollectConfig, collect, collect_trajectory, read_dataset, read_shard
+from medor_core.dataset import read_dataset, read_shard
+from medor_sim_bridge.collect import CollectConfig, collect, collect_trajectory
 from medor_sim_bridge.world import WorldConfig, make_world
 
 TINY = dict(categories=("Skirt",), length=2, shard_size=1, resolution=0.03, image_size=32, move_steps=10,

@@ -3,16 +3,17 @@ project(medor_msgs)
 
 find_package(ament_cmake REQUIRED)
 find_package(rosidl_default_generators REQUIRED)
+find_package(builtin_interfaces REQUIRED)
 find_package(std_msgs REQUIRED)
 find_package(geometry_msgs REQUIRED)
 
 rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/ClothMesh.msg"
-  "msg/PickPlace.msg"
-  "msg/ExecutionStatus.msg"
+  "msg/PlannerDecision.msg"
   "srv/PredictRollouts.srv"
   "srv/ResetEpisode.srv"
-  DEPENDENCIES std_msgs geometry_msgs
+  "action/PickPlace.action"
+  DEPENDENCIES builtin_interfaces std_msgs geometry_msgs
 )
 
 ament_export_dependencies(rosidl_default_runtime)

@@ -3,15 +3,19 @@
 <package format="3">
   <name>medor_msgs</name>
   <version>0.1.0</version>
-  <description>ROS 2 interfaces of the MEDOR cloth-manipulation graph: cloth meshes, pick-and-place goals, gripper status, rollout prediction and episode reset services.</description>
+  <description>ROS 2 interfaces of the MEDOR cloth-manipulation graph: cloth meshes, planner decisions, the pick-and-place action, rollout prediction and episode reset services.</description>
   <maintainer email="medor-dev@example.com">MEDOR developers</maintainer>
   <license>Apache-2.0</license>
 
   <buildtool_depend>ament_cmake</buildtool_depend>
   <buildtool_depend>rosidl_default_generators</buildtool_depend>
 
+  <depend>builtin_interfaces</depend>
   <depend>std_msgs</depend>
   <depend>geometry_msgs</depend>
+  <!-- actions: rosidl generates them on these two (both published as Jazzy wheels) -->
+  <depend>action_msgs</depend>
+  <depend>unique_identifier_msgs</depend>
 
   <exec_depend>rosidl_default_runtime</exec_depend>
 

@@ -11,15 +11,15 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),
+        ("share/" + PACKAGE + "/config", ["config/planner.yaml"]),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
     maintainer="MEDOR developers",
     maintainer_email="medor-dev@example.com",
-    description="Random-shooting pick-and-place planner over predicted mesh rollouts, rewards, evaluation harness, planner_node.",
+    description="Random-shooting pick-and-place planner over predicted mesh rollouts: action sampler, rewards, the pure decision loop, planner_node.",
     license="Apache-2.0",
     entry_points={"console_scripts": [
         "planner_node = medor_planner.planner_node:main",
-        "medor-graph = medor_planner.graph_runner:main",
     ]},
 )

@@ -13,16 +13,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from medor_core.types import CameraIntrinsics, InvalidDataError
-
-#: Camera height above the table, metres (paper).
-DEFAULT_CAMERA_HEIGHT_M = 0.65
-#: Horizontal field of view, degrees: covers the paper's 0.53 m workspace at 0.65 m (ref code).
-DEFAULT_FOV_DEG = 45.0
-#: Image size the reconstruction model takes (paper: 200 x 200).
-DEFAULT_IMAGE_SIZE = 200
+from medor_core.workspace import CAMERA_FOV_DEG, CAMERA_HEIGHT_M, IMAGE_SIZE_PX
 
 
-def top_down_pose(height_m: float = DEFAULT_CAMERA_HEIGHT_M) -> np.ndarray:
+def top_down_pose(height_m: float = CAMERA_HEIGHT_M) -> np.ndarray:
     """(4, 4) float64 world_from_optical transform of a camera at (0, 0, height) looking down."""
     pose = np.eye(4)
     pose[:3, :3] = np.diag([1.0, -1.0, -1.0])  # columns: optical x, y, z axes in world coordinates
@@ -46,8 +40,8 @@ class PinholeCamera:
         object.__setattr__(self, "world_from_camera", pose)
 
     @classmethod
-    def top_down(cls, width: int = DEFAULT_IMAGE_SIZE, height: int = DEFAULT_IMAGE_SIZE,
-                 fov_deg: float = DEFAULT_FOV_DEG, camera_height_m: float = DEFAULT_CAMERA_HEIGHT_M
+    def top_down(cls, width: int = IMAGE_SIZE_PX, height: int = IMAGE_SIZE_PX,
+                 fov_deg: float = CAMERA_FOV_DEG, camera_height_m: float = CAMERA_HEIGHT_M
                  ) -> "PinholeCamera":
         return cls(CameraIntrinsics.from_fov(width, height, fov_deg), top_down_pose(camera_height_m))
 

@@ -18,24 +18,29 @@ import sys
 
 import numpy as np
 from builtin_interfaces.msg import Time
-from geometry_msgs.msg import Point
+from geometry_msgs.msg import Point, TransformStamped
+from medor_msgs import action as medor_action
 from medor_msgs import msg as medor_msg
 from medor_msgs import srv as medor_srv
+from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import CameraInfo, Image
 
 from medor_core.types import (
-    CAMERA_OPTICAL_FRAME,
     CameraIntrinsics,
+    CameraPose,
     ClothMesh,
     DepthFrame,
     EpisodeRequest,
     EpisodeResult,
-    ExecutionStatus,
     InvalidDataError,
     PickPlaceAction,
+    PickPlaceFeedback,
+    PickPlaceResult,
+    PlannerDecision,
     RolloutRequest,
     RolloutResult,
 )
+from medor_core.workspace import CAMERA_OPTICAL_FRAME
 
 DEPTH_ENCODINGS = ("32FC1", "16UC1")
 _BYTES_PER_PIXEL = {"32FC1": 4, "16UC1": 2}
@@ -98,6 +103,10 @@ def _point(xyz: np.ndarray) -> Point:
     return Point(x=float(xyz[0]), y=float(xyz[1]), z=float(xyz[2]))
 
 
+def _xyz(point: Point) -> np.ndarray:
+    return np.array([point.x, point.y, point.z])
+
+
 # --- ClothMesh -----------------------------------------------------------------------------------
 
 def cloth_mesh_to_msg(mesh: ClothMesh) -> medor_msg.ClothMesh:
@@ -134,33 +143,25 @@ def cloth_mesh_from_msg(msg: medor_msg.ClothMesh) -> ClothMesh:
         )
 
 
-# --- PickPlace -----------------------------------------------------------------------------------
+# --- PickPlace action: goal, result, feedback ------------------------------------------------------
 
-def pick_place_to_msg(action: PickPlaceAction) -> medor_msg.PickPlace:
-    msg = medor_msg.PickPlace()
+def pick_place_goal_to_msg(action: PickPlaceAction) -> medor_action.PickPlace.Goal:
+    msg = medor_action.PickPlace.Goal()
     msg.header.frame_id = action.frame_id
     msg.header.stamp = stamp_to_msg(action.stamp_ns)
-    msg.goal_id = action.goal_id
     msg.pick = _point(action.pick)
     msg.place = _point(action.place)
-    msg.lift_height = float(action.lift_height)
-    msg.num_move_steps = action.num_move_steps
-    msg.num_settle_steps = action.num_settle_steps
     msg.pick_vertex = action.pick_vertex
     msg.predicted_reward = float(action.predicted_reward)
     msg.method = action.method
     return msg
 
 
-def pick_place_from_msg(msg: medor_msg.PickPlace) -> PickPlaceAction:
-    with _decoding("PickPlace"):
+def pick_place_goal_from_msg(msg: medor_action.PickPlace.Goal) -> PickPlaceAction:
+    with _decoding("PickPlace goal"):
         return PickPlaceAction(
-            pick=np.array([msg.pick.x, msg.pick.y, msg.pick.z]),
-            place=np.array([msg.place.x, msg.place.y, msg.place.z]),
-            goal_id=msg.goal_id,
-            lift_height=float(msg.lift_height),
-            num_move_steps=int(msg.num_move_steps),
-            num_settle_steps=int(msg.num_settle_steps),
+            pick=_xyz(msg.pick),
+            place=_xyz(msg.place),
             pick_vertex=int(msg.pick_vertex),
             predicted_reward=float(msg.predicted_reward),
             method=msg.method,
@@ -169,21 +170,93 @@ def pick_place_from_msg(msg: medor_msg.PickPlace) -> PickPlaceAction:
         )
 
 
-# --- ExecutionStatus -----------------------------------------------------------------------------
+def pick_place_result_to_msg(result: PickPlaceResult) -> medor_action.PickPlace.Result:
+    return medor_action.PickPlace.Result(outcome=int(result.outcome), reason=result.reason,
+                                         first_frame_stamp=stamp_to_msg(result.first_frame_stamp_ns))
 
-def execution_status_to_msg(status: ExecutionStatus) -> medor_msg.ExecutionStatus:
-    msg = medor_msg.ExecutionStatus()
-    msg.header.stamp = stamp_to_msg(status.stamp_ns)
-    msg.goal_id = status.goal_id
-    msg.state = int(status.state)
-    msg.reason = status.reason
+
+def pick_place_result_from_msg(msg: medor_action.PickPlace.Result) -> PickPlaceResult:
+    with _decoding("PickPlace result"):
+        return PickPlaceResult(outcome=msg.outcome, reason=msg.reason,
+                               first_frame_stamp_ns=stamp_from_msg(msg.first_frame_stamp))
+
+
+def pick_place_feedback_to_msg(feedback: PickPlaceFeedback) -> medor_action.PickPlace.Feedback:
+    return medor_action.PickPlace.Feedback(phase=int(feedback.phase), picker_position=_point(feedback.picker_position),
+                                           progress=float(feedback.progress))
+
+
+def pick_place_feedback_from_msg(msg: medor_action.PickPlace.Feedback) -> PickPlaceFeedback:
+    with _decoding("PickPlace feedback"):
+        return PickPlaceFeedback(phase=msg.phase, picker_position=_xyz(msg.picker_position),
+                                 progress=float(msg.progress))
+
+
+# --- PlannerDecision -------------------------------------------------------------------------------
+
+def planner_decision_to_msg(decision: PlannerDecision) -> medor_msg.PlannerDecision:
+    action = decision.action
+    msg = medor_msg.PlannerDecision()
+    msg.header.frame_id = action.frame_id
+    msg.header.stamp = stamp_to_msg(decision.stamp_ns)
+    msg.index = decision.index
+    msg.goal_id = decision.goal_id
+    msg.pick, msg.place = _point(action.pick), _point(action.place)
+    msg.pick_vertex = action.pick_vertex
+    msg.method = action.method
+    msg.predicted_reward = float(action.predicted_reward)
+    msg.noop_reward = float(decision.noop_reward)
+    msg.num_candidates = decision.num_candidates
+    msg.mesh_source = decision.mesh_source
+    msg.sampling_s, msg.rollouts_s = float(decision.sampling_s), float(decision.rollouts_s)
+    msg.scoring_s, msg.execution_s = float(decision.scoring_s), float(decision.execution_s)
+    msg.state, msg.outcome, msg.reason = int(decision.state), int(decision.outcome), decision.reason
+    msg.first_frame_stamp = stamp_to_msg(decision.first_frame_stamp_ns)
     return msg
 
 
-def execution_status_from_msg(msg: medor_msg.ExecutionStatus) -> ExecutionStatus:
-    with _decoding("ExecutionStatus"):
-        return ExecutionStatus(goal_id=msg.goal_id, state=msg.state, reason=msg.reason,
-                               stamp_ns=stamp_from_msg(msg.header.stamp))
+def planner_decision_from_msg(msg: medor_msg.PlannerDecision) -> PlannerDecision:
+    with _decoding("PlannerDecision"):
+        stamp = stamp_from_msg(msg.header.stamp)
+        action = PickPlaceAction(pick=_xyz(msg.pick), place=_xyz(msg.place), pick_vertex=int(msg.pick_vertex),
+                                 predicted_reward=float(msg.predicted_reward), method=msg.method,
+                                 frame_id=msg.header.frame_id, stamp_ns=stamp)
+        return PlannerDecision(index=int(msg.index), action=action, noop_reward=float(msg.noop_reward),
+                               num_candidates=int(msg.num_candidates), mesh_source=msg.mesh_source,
+                               goal_id=msg.goal_id, sampling_s=float(msg.sampling_s),
+                               rollouts_s=float(msg.rollouts_s), scoring_s=float(msg.scoring_s),
+                               execution_s=float(msg.execution_s), state=msg.state, outcome=msg.outcome,
+                               reason=msg.reason, first_frame_stamp_ns=stamp_from_msg(msg.first_frame_stamp),
+                               stamp_ns=stamp)
+
+
+# --- Camera pose (geometry_msgs/TransformStamped) -----------------------------------------------
+
+def camera_pose_to_msg(pose: CameraPose) -> TransformStamped:
+    """The optical frame's pose as a transform world <- camera, as a static TF would carry it."""
+    msg = TransformStamped()
+    msg.header.frame_id = pose.frame_id
+    msg.header.stamp = stamp_to_msg(pose.stamp_ns)
+    msg.child_frame_id = pose.child_frame_id
+    translation = pose.world_from_camera[:3, 3]
+    msg.transform.translation.x, msg.transform.translation.y, msg.transform.translation.z = map(float, translation)
+    x, y, z, w = Rotation.from_matrix(pose.world_from_camera[:3, :3]).as_quat()
+    msg.transform.rotation.x, msg.transform.rotation.y = float(x), float(y)
+    msg.transform.rotation.z, msg.transform.rotation.w = float(z), float(w)
+    return msg
+
+
+def camera_pose_from_msg(msg: TransformStamped) -> CameraPose:
+    with _decoding("camera pose"):
+        t, q = msg.transform.translation, msg.transform.rotation
+        quaternion = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
+        if not np.isfinite(quaternion).all() or abs(np.linalg.norm(quaternion) - 1.0) > 1e-3:
+            raise MessageFormatError(f"rotation: {quaternion.tolist()} is not a unit quaternion")
+        pose = np.eye(4)
+        pose[:3, :3] = Rotation.from_quat(quaternion).as_matrix()
+        pose[:3, 3] = [t.x, t.y, t.z]
+        return CameraPose(world_from_camera=pose, frame_id=msg.header.frame_id, child_frame_id=msg.child_frame_id,
+                          stamp_ns=stamp_from_msg(msg.header.stamp))
 
 
 # --- PredictRollouts -----------------------------------------------------------------------------
@@ -198,7 +271,6 @@ def rollout_request_to_msg(request: RolloutRequest) -> medor_srv.PredictRollouts
         msg.pick_vertices = request.pick_vertices.astype(np.int32)
     msg.num_pull_steps = request.num_pull_steps
     msg.num_settle_steps = request.num_settle_steps
-    msg.lift_height = float(request.lift_height)
     return msg
 
 
@@ -215,7 +287,6 @@ def rollout_request_from_msg(msg: medor_srv.PredictRollouts.Request) -> RolloutR
             pick_vertices=_optional_rows("pick_vertices", msg.pick_vertices, np.int64, 1, k),
             num_pull_steps=int(msg.num_pull_steps),
             num_settle_steps=int(msg.num_settle_steps),
-            lift_height=float(msg.lift_height),
         )
 
 

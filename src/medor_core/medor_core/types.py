@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from medor_core.workspace import CAMERA_OPTICAL_FRAME, WORLD_FRAME
+
 #: Garment categories, as in the paper (CLOTH3D subsets); ``ClothMesh.category`` is one of them or "".
 CATEGORIES = ("Trousers", "Shirt", "Dress", "Skirt", "Jumpsuit")
 #: A square single-layer test cloth of the simulator (the folded-sheet sanity check of cloth
@@ -27,8 +29,6 @@ INITIAL_STATE_MODES = ("random", "drop", "flat", "test_set", "folded")
 #: Where a mesh came from (``medor_msgs/msg/ClothMesh`` SOURCE_* constants), or "".
 MESH_SOURCES = ("sim_ground_truth", "perception", "perception_raw")
 
-WORLD_FRAME = "world"
-CAMERA_OPTICAL_FRAME = "camera_depth_optical_frame"
 
 
 class InvalidDataError(ValueError):
@@ -49,7 +49,17 @@ def _array(name: str, value, dtype, shape: tuple, *, finite: bool = True) -> np.
     return array
 
 
+def _text(name: str, value: str) -> str:
+    """A string a ROS string field can carry: a C string, so a NUL would cut it short on the wire."""
+    if not isinstance(value, str):
+        raise InvalidDataError(f"{name}: expected a string, got {type(value).__name__}")
+    if "\x00" in value:
+        raise InvalidDataError(f"{name}: {value!r} contains a NUL character")
+    return value
+
+
 def _choice(name: str, value: str, allowed: tuple[str, ...], *, empty_ok: bool = True) -> str:
+    _text(name, value)
     if (value == "" and empty_ok) or value in allowed:
         return value
     raise InvalidDataError(f"{name}: {value!r} is not one of {allowed}" + (" or ''" if empty_ok else ""))
@@ -99,6 +109,7 @@ class ClothMesh:
             _set(self, "visibility", _array("visibility", visibility, np.bool_, (n,)))
         _choice("category", self.category, CLOTH_KINDS)
         _choice("source", self.source, MESH_SOURCES)
+        _text("frame_id", self.frame_id)
 
     @property
     def num_vertices(self) -> int:
@@ -163,14 +174,11 @@ class DepthFrame:
 
 @dataclass(frozen=True)
 class PickPlaceAction:
-    """A pick-and-place goal. pick, place: (3,) float32, metres, world frame."""
+    """A pick-and-place goal (``medor_msgs/action/PickPlace`` goal). pick, place: (3,) float32,
+    metres, in ``frame_id`` (the executor accepts only the world frame)."""
 
     pick: np.ndarray
     place: np.ndarray
-    goal_id: str = ""
-    lift_height: float = 0.0
-    num_move_steps: int = 0
-    num_settle_steps: int = 0
     pick_vertex: int = -1
     predicted_reward: float = float("nan")
     method: str = ""
@@ -180,54 +188,153 @@ class PickPlaceAction:
     def __post_init__(self) -> None:
         _set(self, "pick", _array("pick", self.pick, np.float32, (3,)))
         _set(self, "place", _array("place", self.place, np.float32, (3,)))
-        if not (math.isfinite(self.lift_height) and self.lift_height >= 0.0):
-            raise InvalidDataError(f"lift_height: must be finite and >= 0, got {self.lift_height}")
-        if self.num_move_steps < 0 or self.num_settle_steps < 0:
-            raise InvalidDataError("num_move_steps and num_settle_steps must be >= 0")
-        if self.pick_vertex < -1:
-            raise InvalidDataError(f"pick_vertex: must be >= -1, got {self.pick_vertex}")
+        if not -1 <= self.pick_vertex < 2**31:
+            raise InvalidDataError(f"pick_vertex: must lie in [-1, 2**31), got {self.pick_vertex}")
         if math.isinf(self.predicted_reward):
             raise InvalidDataError("predicted_reward: must be finite or NaN (none)")
+        _text("method", self.method)
+        _text("frame_id", self.frame_id)
 
     def __eq__(self, other) -> bool:
         if not isinstance(other, PickPlaceAction):
             return NotImplemented
-        scalars = ("goal_id", "lift_height", "num_move_steps", "num_settle_steps", "pick_vertex", "method",
-                   "frame_id", "stamp_ns")
         same_reward = (self.predicted_reward == other.predicted_reward
                        or (math.isnan(self.predicted_reward) and math.isnan(other.predicted_reward)))
         return (np.array_equal(self.pick, other.pick) and np.array_equal(self.place, other.place) and same_reward
-                and all(getattr(self, s) == getattr(other, s) for s in scalars))
+                and all(getattr(self, s) == getattr(other, s) for s in ("pick_vertex", "method", "frame_id",
+                                                                         "stamp_ns")))
 
 
-class ExecutionState(enum.IntEnum):
-    """Values of ``medor_msgs/msg/ExecutionStatus.state``."""
+class PickPlaceOutcome(enum.IntEnum):
+    """Values of ``medor_msgs/action/PickPlace`` result ``outcome`` (see the .action file)."""
 
-    ACCEPTED = 0
-    REJECTED = 1
-    EXECUTING = 2
-    SUCCEEDED = 3
-    FAILED = 4
+    SUCCEEDED = 0
+    INVALID_GOAL = 1
+    NOTHING_TO_PICK = 2
+    DIVERGED = 3
+    OUT_OF_VIEW = 4
+    CANCELED = 5
+    PREEMPTED = 6
+    ERROR = 7
 
 
 @dataclass(frozen=True)
-class ExecutionStatus:
-    """What the executor says about one goal."""
+class PickPlaceResult:
+    """How a pick-and-place goal ended; ``first_frame_stamp_ns``: the first frame published after it
+    (0 = none)."""
 
-    goal_id: str
-    state: ExecutionState
+    outcome: PickPlaceOutcome
     reason: str = ""
+    first_frame_stamp_ns: int = 0
+
+    def __post_init__(self) -> None:
+        try:
+            _set(self, "outcome", PickPlaceOutcome(self.outcome))
+        except ValueError:
+            raise InvalidDataError(f"outcome: {self.outcome!r} is not a PickPlaceOutcome") from None
+        _text("reason", self.reason)
+        if self.first_frame_stamp_ns < 0:
+            raise InvalidDataError(f"first_frame_stamp_ns: must be >= 0, got {self.first_frame_stamp_ns}")
+
+
+class PickPlacePhase(enum.IntEnum):
+    """Values of ``medor_msgs/action/PickPlace`` feedback ``phase``."""
+
+    GRASPING = 0
+    MOVING = 1
+    SETTLING = 2
+
+
+@dataclass(frozen=True)
+class PickPlaceFeedback:
+    """picker_position: (3,) float32 metres, world frame, NaN after the release; progress in [0, 1]."""
+
+    phase: PickPlacePhase
+    picker_position: np.ndarray
+    progress: float
+
+    def __post_init__(self) -> None:
+        try:
+            _set(self, "phase", PickPlacePhase(self.phase))
+        except ValueError:
+            raise InvalidDataError(f"phase: {self.phase!r} is not a PickPlacePhase") from None
+        _set(self, "picker_position", _array("picker_position", self.picker_position, np.float32, (3,), finite=False))
+        if not 0.0 <= self.progress <= 1.0:
+            raise InvalidDataError(f"progress: must lie in [0, 1], got {self.progress}")
+
+
+class DecisionState(enum.IntEnum):
+    """Values of ``medor_msgs/msg/PlannerDecision.state``."""
+
+    DECIDED = 0
+    NOT_SENT = 1
+    REJECTED = 2
+    SUCCEEDED = 3
+    ABORTED = 4
+    CANCELED = 5
+    LOST = 6
+
+    @property
+    def is_final(self) -> bool:
+        return self is not DecisionState.DECIDED
+
+
+@dataclass(frozen=True)
+class PlannerDecision:
+    """One decision of the planner (``medor_msgs/msg/PlannerDecision``); ``stamp_ns`` is the stamp of
+    the mesh it was planned on. Timings are wall seconds."""
+
+    index: int
+    action: PickPlaceAction
+    noop_reward: float = float("nan")
+    num_candidates: int = 0
+    mesh_source: str = ""
+    goal_id: str = ""
+    sampling_s: float = 0.0
+    rollouts_s: float = 0.0
+    scoring_s: float = 0.0
+    execution_s: float = 0.0
+    state: DecisionState = DecisionState.DECIDED
+    outcome: PickPlaceOutcome = PickPlaceOutcome.SUCCEEDED
+    reason: str = ""
+    first_frame_stamp_ns: int = 0
     stamp_ns: int = 0
 
     def __post_init__(self) -> None:
         try:
-            _set(self, "state", ExecutionState(self.state))
-        except ValueError:
-            raise InvalidDataError(f"state: {self.state!r} is not an ExecutionState") from None
+            _set(self, "state", DecisionState(self.state))
+            _set(self, "outcome", PickPlaceOutcome(self.outcome))
+        except ValueError as error:
+            raise InvalidDataError(f"state or outcome: {error}") from None
+        if not (0 <= self.index < 2**32 and 0 <= self.num_candidates < 2**32):
+            raise InvalidDataError("index and num_candidates must lie in [0, 2**32)")
+        for name in ("sampling_s", "rollouts_s", "scoring_s", "execution_s"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise InvalidDataError(f"{name}: must be finite and >= 0, got {getattr(self, name)}")
+        _choice("mesh_source", self.mesh_source, MESH_SOURCES)
+        _text("goal_id", self.goal_id)
+        _text("reason", self.reason)
 
-    @property
-    def is_final(self) -> bool:
-        return self.state in (ExecutionState.REJECTED, ExecutionState.SUCCEEDED, ExecutionState.FAILED)
+
+@dataclass(frozen=True, eq=False)
+class CameraPose:
+    """Where the depth camera's optical frame is: world_from_camera (4, 4) float64 rigid transform
+    from ``child_frame_id`` (the CameraInfo's frame) to ``frame_id`` (the world)."""
+
+    world_from_camera: np.ndarray
+    frame_id: str = WORLD_FRAME
+    child_frame_id: str = CAMERA_OPTICAL_FRAME
+    stamp_ns: int = 0
+
+    def __post_init__(self) -> None:
+        pose = _array("world_from_camera", self.world_from_camera, np.float64, (4, 4))
+        rotation = pose[:3, :3]
+        if (not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-5) or np.linalg.det(rotation) < 0
+                or not np.allclose(pose[3], [0, 0, 0, 1])):
+            raise InvalidDataError("world_from_camera: must be a rigid transform (rotation, translation)")
+        _set(self, "world_from_camera", pose)
+        _text("frame_id", self.frame_id)
+        _text("child_frame_id", self.child_frame_id)
 
 
 @dataclass(frozen=True, eq=False)
@@ -245,7 +352,6 @@ class RolloutRequest:
     pick_vertices: np.ndarray | None = None
     num_pull_steps: int = 0
     num_settle_steps: int = 0
-    lift_height: float = 0.0
 
     def __post_init__(self) -> None:
         picks = _array("picks", self.picks, np.float32, (None, 3))
@@ -259,10 +365,8 @@ class RolloutRequest:
             if vertices.min() < 0 or vertices.max() >= self.mesh.num_vertices:
                 raise InvalidDataError(f"pick_vertices: indices must lie in [0, {self.mesh.num_vertices})")
             _set(self, "pick_vertices", vertices)
-        if self.num_pull_steps < 0 or self.num_settle_steps < 0:
-            raise InvalidDataError("num_pull_steps and num_settle_steps must be >= 0")
-        if not (math.isfinite(self.lift_height) and self.lift_height >= 0.0):
-            raise InvalidDataError(f"lift_height: must be finite and >= 0, got {self.lift_height}")
+        if not (0 <= self.num_pull_steps < 2**32 and 0 <= self.num_settle_steps < 2**32):
+            raise InvalidDataError("num_pull_steps and num_settle_steps must lie in [0, 2**32)")
 
     @property
     def num_actions(self) -> int:

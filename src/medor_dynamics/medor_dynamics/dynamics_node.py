@@ -2,11 +2,15 @@
 
 The model is chosen by the ``model`` parameter: ``xpbd`` (physics, no weights, the default) or
 ``gnn`` with ``checkpoint`` (a model.pt of medor-train-dynamics; ``compile: true`` runs it through
-torch.compile, compiled before the service starts). A malformed request (wrong array
-sizes, non-finite values, K = 0, no faces) gets ``success: false`` and the reason; the node keeps
-serving. A bad model or checkpoint fails at start-up with the file and field named.
+torch.compile, compiled before the service starts). Requests are rolled out one at a time by the
+node's worker thread, never in the service callback, which only hands the request over and awaits
+the answer. A request beyond the limits (``max_actions``, ``max_vertices``,
+``max_vertex_rollouts`` = K x N, ``max_steps``) or malformed (wrong array sizes, non-finite values,
+K = 0, no faces) gets ``success: false`` and the reason at once; the node keeps serving. A bad
+model, parameter or checkpoint fails at start-up naming the file and field. Once the model is
+ready the node publishes its heartbeat /medor/predict_rollouts/alive.
 
-Run: ``python -m medor_dynamics.dynamics_node --ros-args --params-file config/dynamics.yaml``
+Run: ``python -m medor_dynamics.dynamics_node --ros-args --params-file <share>/medor_dynamics/config/dynamics.yaml``
 """
 
 from __future__ import annotations
@@ -14,78 +18,92 @@ from __future__ import annotations
 import sys
 import time
 
-import rclpy
 import torch
 from medor_msgs.srv import PredictRollouts
-from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 
 from medor_core import codecs
+from medor_core.heartbeat import start_heartbeat
+from medor_core.node_main import run_node
+from medor_core.parameters import ParameterSpec, declare_parameters, refuse_unappliable_changes
+from medor_core.topics import DYNAMICS_HEARTBEAT_TOPIC, PREDICT_ROLLOUTS_SERVICE
 from medor_core.types import InvalidDataError
-from medor_dynamics.predictor import PredictorLimits, RolloutPredictor, make_model
-from medor_dynamics.rollout import RolloutConfig
+from medor_core.worker import Worker, await_job
+from medor_dynamics.predictor import MODELS, PredictorLimits, RolloutPredictor, make_model
+from medor_dynamics.rollout import DEFAULT_PULL_STEPS, DEFAULT_SETTLE_STEPS, RolloutConfig
 
-_PARAMETERS = {
-    "model": ("xpbd", "dynamics model: xpbd (no weights) or gnn"),
-    "checkpoint": ("", "model.pt of medor-train-dynamics, for model gnn"),
-    "device": ("cpu", "torch device: cpu or cuda"),
-    "dtype": ("float32", "float32, bfloat16 or float64"),
-    "chunk_size": (512, "candidates rolled out together"),
-    "pull_steps": (10, "default model steps while pulling (reference code)"),
-    "settle_steps": (6, "default model steps after the release (reference code)"),
-    "max_actions": (2048, "larger requests are refused"),
-    "torch_threads": (1, "torch CPU threads"),
-    "compile": (False, "gnn only: run it through torch.compile (compiled at start-up: 11-35 s on 2 cores)"),
-}
+_LIMITS = PredictorLimits()
+PARAMETERS = [
+    ParameterSpec("model", "xpbd", "dynamics model: xpbd (no weights) or gnn", choices=MODELS),
+    ParameterSpec("checkpoint", "", "model.pt of medor-train-dynamics, for model gnn"),
+    ParameterSpec("device", "cpu", "torch device", choices=("cpu", "cuda")),
+    ParameterSpec("dtype", "float32", "rollout dtype", choices=("float32", "bfloat16", "float64")),
+    ParameterSpec("chunk_size", 512, "candidates rolled out together", low=1, high=4096),
+    ParameterSpec("pull_steps", DEFAULT_PULL_STEPS, "default model steps while pulling (reference code)",
+                  low=1, high=_LIMITS.max_steps),
+    ParameterSpec("settle_steps", DEFAULT_SETTLE_STEPS, "default model steps after the release (reference code)",
+                  low=0, high=_LIMITS.max_steps),
+    ParameterSpec("max_actions", _LIMITS.max_actions, "larger requests are refused", low=1, high=65536),
+    ParameterSpec("max_vertices", _LIMITS.max_vertices, "meshes with more vertices are refused", low=3, high=100_000),
+    ParameterSpec("max_vertex_rollouts", _LIMITS.max_vertex_rollouts,
+                  "requests with more actions x vertices are refused", low=1, high=10**9),
+    ParameterSpec("max_steps", _LIMITS.max_steps, "requests with more pull or settle steps are refused",
+                  low=1, high=1000),
+    ParameterSpec("max_abs_coordinate", _LIMITS.max_abs_coordinate,
+                  "requests with geometry further from the origin are refused, m", low=0.1, high=1000.0),
+    ParameterSpec("torch_threads", 1, "torch CPU threads", low=1, high=256),
+    ParameterSpec("compile", False, "gnn only: run it through torch.compile (compiled at start-up: 11-35 s on 2 cores)"),
+]
 
 
 class DynamicsNode(Node):
-    def __init__(self):
+    def __init__(self, argv: list[str] | None = None):
         super().__init__("dynamics_node")
-        for name, (default, description) in _PARAMETERS.items():
-            self.declare_parameter(name, default, ParameterDescriptor(description=description))
-        value = lambda name: self.get_parameter(name).value  # noqa: E731
-        torch.set_num_threads(value("torch_threads"))
-        model = make_model(value("model"), value("checkpoint"), value("device"), value("compile"))
-        config = RolloutConfig(pull_steps=value("pull_steps"), settle_steps=value("settle_steps"),
-                               chunk_size=value("chunk_size"), device=value("device"), dtype=value("dtype"))
-        self.predictor = RolloutPredictor(model, config, PredictorLimits(max_actions=value("max_actions")))
-        if value("compile"):
+        values = declare_parameters(self, PARAMETERS, argv)
+        refuse_unappliable_changes(self, PARAMETERS)
+        torch.set_num_threads(values["torch_threads"])
+        model = make_model(values["model"], values["checkpoint"], values["device"], values["compile"])
+        config = RolloutConfig(pull_steps=values["pull_steps"], settle_steps=values["settle_steps"],
+                               chunk_size=values["chunk_size"], device=values["device"], dtype=values["dtype"])
+        limits = PredictorLimits(max_actions=values["max_actions"], max_vertices=values["max_vertices"],
+                                 max_vertex_rollouts=values["max_vertex_rollouts"], max_steps=values["max_steps"],
+                                 max_abs_coordinate=values["max_abs_coordinate"])
+        self.predictor = RolloutPredictor(model, config, limits)
+        self.worker = Worker("dynamics_node worker")
+        if values["compile"]:
             begin = time.perf_counter()
             self.predictor.warm_up()
-            self.get_logger().info(f"compiled the {value('model')} model in {time.perf_counter() - begin:.1f} s")
-        self.create_service(PredictRollouts, "/medor/predict_rollouts", self.on_request)
-        self.get_logger().info(f"serving /medor/predict_rollouts with model {value('model')} on {value('device')}")
+            self.get_logger().info(f"compiled the {values['model']} model in {time.perf_counter() - begin:.1f} s")
+        self.create_service(PredictRollouts, PREDICT_ROLLOUTS_SERVICE, self.on_request,
+                            callback_group=MutuallyExclusiveCallbackGroup())
+        self.heartbeat = start_heartbeat(self, DYNAMICS_HEARTBEAT_TOPIC, f"dynamics_node ({values['model']})")
+        self.get_logger().info(f"serving {PREDICT_ROLLOUTS_SERVICE} with model {values['model']} on {values['device']}")
 
-    def on_request(self, request, response):
+    async def on_request(self, request, response):
         try:
-            result = self.predictor(codecs.rollout_request_from_msg(request))
+            rollout_request = codecs.rollout_request_from_msg(request)
+            self.predictor.check(rollout_request)
         except InvalidDataError as error:
             self.get_logger().warning(f"refused a PredictRollouts request: {error}")
             return codecs.rollout_error_to_response(str(error), response)
+        try:
+            result = await await_job(self.executor, self.worker, self.predictor, rollout_request)
         except Exception as error:  # noqa: BLE001 - the service must answer and survive
             self.get_logger().error(f"PredictRollouts failed: {type(error).__name__}: {error}")
             return codecs.rollout_error_to_response(f"{type(error).__name__}: {error}", response)
+        if result is None:
+            return codecs.rollout_error_to_response("dynamics_node is shutting down", response)
         self.get_logger().info(f"predicted {result.final_positions.shape[0]} rollouts in {result.compute_time_s:.2f} s")
         return codecs.rollout_result_to_response(result, response)
 
+    def destroy_node(self):
+        self.worker.stop()
+        return super().destroy_node()
 
-def main(args=None) -> None:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = DynamicsNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except ValueError as error:  # bad model, checkpoint or parameter: say why and stop
-        print(f"dynamics_node: error: {error}", file=sys.stderr)
-        sys.exit(2)
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+
+def main(args: list[str] | None = None) -> None:
+    sys.exit(run_node(DynamicsNode, "dynamics_node", args))
 
 
 if __name__ == "__main__":

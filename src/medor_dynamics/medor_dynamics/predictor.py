@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from medor_core.types import InvalidDataError, RolloutRequest, RolloutResult
@@ -37,8 +38,14 @@ def make_model(kind: str, checkpoint: str = "", device: str = "cpu", compile: bo
 
 @dataclass(frozen=True)
 class PredictorLimits:
-    max_actions: int = 2048
-    max_vertices: int = 5000
+    """The largest request answered; bigger ones are refused at once, so that every accepted request
+    is answered in bounded time (the product K x N bounds the work of a rollout step)."""
+
+    max_actions: int = 1024
+    max_vertices: int = 2000
+    max_vertex_rollouts: int = 600_000  # K x N
+    max_steps: int = 50  # num_pull_steps and num_settle_steps each
+    max_abs_coordinate: float = 10.0  # m: geometry further out is not a cloth on a table
 
 
 class RolloutPredictor:
@@ -49,6 +56,12 @@ class RolloutPredictor:
 
     def __call__(self, request: RolloutRequest) -> RolloutResult:
         """Raises InvalidDataError for requests the model cannot take."""
+        self.check(request)
+        with torch.no_grad():
+            return predict(self.model, request, self.config)
+
+    def check(self, request: RolloutRequest) -> None:
+        """Raises InvalidDataError naming why ``request`` is beyond this predictor (cheap: no rollout)."""
         if request.mesh.num_faces == 0:
             raise InvalidDataError("mesh: has no faces, so no mesh edges")
         if request.num_actions > self.limits.max_actions:
@@ -56,8 +69,19 @@ class RolloutPredictor:
         if request.mesh.num_vertices > self.limits.max_vertices:
             raise InvalidDataError(f"mesh: {request.mesh.num_vertices} vertices exceed max_vertices "
                                    f"{self.limits.max_vertices}")
-        with torch.no_grad():
-            return predict(self.model, request, self.config)
+        work = request.num_actions * request.mesh.num_vertices
+        if work > self.limits.max_vertex_rollouts:
+            raise InvalidDataError(f"num_actions x vertices: {request.num_actions} x {request.mesh.num_vertices} = "
+                                   f"{work} exceeds max_vertex_rollouts {self.limits.max_vertex_rollouts}")
+        limit = self.limits.max_abs_coordinate
+        for name, points in (("mesh positions", request.mesh.positions), ("mesh rest_positions",
+                             request.mesh.rest_positions), ("picks", request.picks), ("places", request.places)):
+            if points is not None and len(points) and np.abs(points).max() > limit:
+                raise InvalidDataError(f"{name}: a coordinate of {np.abs(points).max():.3g} m is beyond "
+                                       f"max_abs_coordinate {limit} m")
+        for name in ("num_pull_steps", "num_settle_steps"):
+            if getattr(request, name) > self.limits.max_steps:
+                raise InvalidDataError(f"{name}: {getattr(request, name)} exceeds max_steps {self.limits.max_steps}")
 
     def warm_up(self) -> None:
         """Compile (a compiled GNN) or fill the caches now, on a small grid, not in the first request."""

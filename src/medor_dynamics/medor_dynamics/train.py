@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from medor_core.dataset import read_dataset
 from medor_core.types import ClothMesh
 from medor_dynamics.gnn import CONFIGS, GnnDynamics, save_checkpoint
 from medor_dynamics.graph import mesh_graph
@@ -71,8 +72,6 @@ class MeshRecord:
 
 
 def load_records(directory: str | Path) -> list[MeshRecord]:
-    from medor_sim_bridge.collect import read_dataset  # data format only: the trainer reads shards
-
     records = []
     for t in read_dataset(directory):
         actions = [ActionRecord(t.action_planning_positions[a].astype(np.float32), t.action_picker[a],

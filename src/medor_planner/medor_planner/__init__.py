@@ -1,1 +1,1 @@
-"""Random-shooting pick-and-place planner over predicted mesh rollouts, rewards, evaluation harness, planner_node."""
+"""Random-shooting pick-and-place planner over predicted mesh rollouts: sampler, rewards, the pure decision loop (PlannerLoop), planner_node."""

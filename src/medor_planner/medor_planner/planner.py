@@ -10,7 +10,6 @@ of that drop, without its cost).
 
 from __future__ import annotations
 
-import uuid
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -20,6 +19,7 @@ from medor_core.camera import PinholeCamera
 from medor_core.canonical import lying_pose, symmetry_yaws
 from medor_core.metrics import COVERAGE_RADIUS_M
 from medor_core.types import ClothMesh, InvalidDataError, PickPlaceAction, RolloutRequest, RolloutResult
+from medor_core.workspace import WORKSPACE_HALF_EXTENT_M
 from medor_planner.rewards import batched_coverage, canonicalization_reward
 from medor_planner.sampler import Candidates, SamplerConfig, sample_actions
 
@@ -31,7 +31,7 @@ class PlannerConfig:
     task: str = "flattening"
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
     coverage_radius: float = COVERAGE_RADIUS_M
-    workspace_half_extent: float = 0.265  # m: flattening counts coverage inside the 0.53 m workspace only
+    workspace_half_extent: float = WORKSPACE_HALF_EXTENT_M  # flattening counts coverage inside it only
 
 
 @dataclass(frozen=True, eq=False)
@@ -63,12 +63,13 @@ def score(final_positions: np.ndarray, task: str, mesh: ClothMesh, config: Plann
     raise InvalidDataError(f"task: {task!r} is not flattening or canonicalization")
 
 
-def best_plan(mesh: ClothMesh, candidates: Candidates, result: RolloutResult, config: PlannerConfig) -> Plan:
+def best_plan(mesh: ClothMesh, candidates: Candidates, result: RolloutResult, config: PlannerConfig,
+              method: str = "medor") -> Plan:
     rewards = score(result.final_positions, config.task, mesh, config)
     best = int(np.argmax(rewards))
-    action = PickPlaceAction(pick=candidates.picks[best], place=candidates.places[best], goal_id=uuid.uuid4().hex[:12],
+    action = PickPlaceAction(pick=candidates.picks[best], place=candidates.places[best],
                              pick_vertex=int(candidates.pick_vertices[best]), predicted_reward=float(rewards[best]),
-                             method="medor", frame_id=mesh.frame_id)
+                             method=method, frame_id=mesh.frame_id)
     return Plan(action=action, predicted_final=result.final_positions[best], reward=float(rewards[best]),
                 rewards=rewards, candidates=candidates)
 

@@ -1,175 +1,291 @@
 """planner_node: random-shooting pick-and-place planning over predicted mesh rollouts.
 
-Subscribes the mesh (``mesh_topic``: /medor/mesh from perception, or /sim/cloth_state for oracle
-perception) and /camera/depth/camera_info; for a mesh newer than the last finished goal it samples
-``num_candidates`` actions + a no-op, asks /medor/predict_rollouts for their final meshes (or runs
-the rollout engine in-process when ``in_process`` is true), publishes the best on
-/medor/pick_place_goal with RViz markers on /medor/markers (the pick-place arrow, the predicted
-final mesh), and waits for its final /gripper/status before planning again. A dynamics service
-that does not answer within ``service_timeout_s``, or a goal that hears no /gripper/status for
-``gripper_timeout_s``, is logged as an error and planning restarts on the next mesh.
+Wires ROS to the pure ``medor_planner.loop.PlannerLoop``: callbacks decode what arrives (the mesh
+on ``mesh_topic``: /medor/mesh from perception, or /sim/cloth_state for oracle perception; the
+CameraInfo and the camera pose, which pair by the CameraInfo's frame id) and hand it to the node's
+worker thread as an event; the worker runs the loop (sampling and scoring included) and carries out
+its commands: a /medor/predict_rollouts call (or the rollout engine in-process when ``in_process``),
+a /medor/pick_place action goal, /medor/decision messages, RViz markers on /medor/markers. Goal
+responses, feedback and results come back as events through the action client's futures. The
+heartbeats of dynamics_node and of the executor tell the loop within a second when either
+vanishes (``kill -9`` included) and when it is back. ``dry_run: true`` plans and publishes
+decisions without sending goals (replaying a bag).
 
-Run: ``python -m medor_planner.planner_node --ros-args --params-file config/planner.yaml``
+Run: ``python -m medor_planner.planner_node --ros-args --params-file <share>/medor_planner/config/planner.yaml``
 """
 
 from __future__ import annotations
 
-import dataclasses
+import sys
 import time
+import traceback
+from dataclasses import replace
 
 import numpy as np
-import rclpy
-from geometry_msgs.msg import Point
+from action_msgs.msg import GoalStatus
+from geometry_msgs.msg import Point, TransformStamped
+from medor_msgs.action import PickPlace
 from medor_msgs.msg import ClothMesh as ClothMeshMsg
-from medor_msgs.msg import ExecutionStatus as ExecutionStatusMsg
-from medor_msgs.msg import PickPlace
+from medor_msgs.msg import PlannerDecision as PlannerDecisionMsg
 from medor_msgs.srv import PredictRollouts
-from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.executors import ExternalShutdownException
+from rclpy.action import ActionClient
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, QoSProfile
 from sensor_msgs.msg import CameraInfo
 from visualization_msgs.msg import Marker, MarkerArray
 
 from medor_core import codecs
-from medor_core.camera import PinholeCamera, top_down_pose
-from medor_core.types import InvalidDataError
-from medor_planner.planner import Plan, PlannerConfig, best_plan, rollout_request
-from medor_planner.sampler import SamplerConfig, sample_actions
+from medor_core.camera import PinholeCamera
+from medor_core.heartbeat import PeerWatch
+from medor_core.node_main import run_node
+from medor_core.parameters import ParameterSpec, declare_parameters, refuse_unappliable_changes
+from medor_core.qos import EVENT_QOS, GOAL_SERVICE_QOS, LATCHED_STATE_QOS
+from medor_core.topics import (
+    CAMERA_INFO_TOPIC,
+    CAMERA_POSE_TOPIC,
+    DECISION_TOPIC,
+    DYNAMICS_HEARTBEAT_TOPIC,
+    MARKERS_TOPIC,
+    MESH_TOPIC,
+    PICK_PLACE_ACTION,
+    PICK_PLACE_HEARTBEAT_TOPIC,
+    PREDICT_ROLLOUTS_SERVICE,
+)
+from medor_core.types import (
+    TASKS,
+    CameraPose,
+    DecisionState,
+    InvalidDataError,
+    PickPlaceOutcome,
+    PickPlaceResult,
+    RolloutResult,
+)
+from medor_core.worker import Worker
+from medor_core.workspace import WORLD_FRAME
+from medor_planner import loop as events
+from medor_planner.loop import LoopConfig, MeshLimits, PlannerLoop
+from medor_planner.planner import Plan, PlannerConfig
+from medor_planner.sampler import SamplerConfig
 
-#: QoS of /medor/pick_place_goal: the last 10 goals, kept for subscribers that match late.
-GOAL_QOS = QoSProfile(depth=10, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+_LIMITS = MeshLimits()
+PARAMETERS = [
+    ParameterSpec("mesh_topic", MESH_TOPIC, "mesh to plan on: /medor/mesh, or /sim/cloth_state for oracle perception"),
+    ParameterSpec("task", "flattening", "flattening or canonicalization", choices=TASKS),
+    ParameterSpec("num_candidates", 500, "sampled actions per decision (paper: 500), plus a no-op", low=1, high=4096,
+                  read_only=False),
+    ParameterSpec("seed", 0, "seed of the action sampler", low=0, high=2**32 - 1),
+    ParameterSpec("method", "medor", "method name carried by goals and decisions (medor, oracle, vcd, ...)"),
+    ParameterSpec("in_process", False, "run the rollout engine in this process instead of calling dynamics_node"),
+    ParameterSpec("model", "xpbd", "in-process model", choices=("xpbd", "gnn")),
+    ParameterSpec("checkpoint", "", "in-process gnn checkpoint"),
+    ParameterSpec("torch_threads", 1, "torch CPU threads of the in-process model", low=1, high=256),
+    ParameterSpec("rollouts_timeout_s", 120.0, "give up on a dynamics answer after this long", low=0.1, high=3600.0,
+                  read_only=False),
+    ParameterSpec("goal_timeout_s", 300.0, "give up on a goal that has heard nothing for this long", low=0.1,
+                  high=3600.0, read_only=False),
+    ParameterSpec("retry_delay_s", 1.0, "wait this long before planning again after a failure", low=0.0, high=60.0,
+                  read_only=False),
+    ParameterSpec("max_actions", 0, "stop planning after this many finished goals (0 = never)", low=0, high=10**6,
+                  read_only=False),
+    ParameterSpec("dry_run", False, "plan and publish decisions without sending goals (replaying a bag)"),
+    ParameterSpec("max_vertices", _LIMITS.max_vertices, "meshes with more vertices are dropped", low=3, high=100_000),
+    ParameterSpec("max_abs_coordinate", _LIMITS.max_abs_coordinate,
+                  "meshes with a vertex further from the table origin are dropped, m", low=0.1, high=100.0),
+]
 
-_PARAMETERS = {
-    "mesh_topic": ("/medor/mesh", "mesh to plan on: /medor/mesh, or /sim/cloth_state for oracle perception"),
-    "task": ("flattening", "flattening or canonicalization"),
-    "num_candidates": (500, "sampled actions per decision (paper: 500), plus a no-op"),
-    "seed": (0, "seed of the action sampler"),
-    "in_process": (False, "run the rollout engine in this process instead of calling the dynamics service"),
-    "model": ("xpbd", "in-process model: xpbd or gnn"),
-    "checkpoint": ("", "in-process gnn checkpoint"),
-    "service_timeout_s": (120.0, "give up on a dynamics answer after this long"),
-    "gripper_timeout_s": (300.0, "plan again when a goal has had no /gripper/status for this long"),
-    "camera_height": (0.65, "camera height above the table, m (the optical frame looks straight down)"),
-    "max_actions": (0, "stop planning after this many goals (0 = never)"),
-}
-
-IDLE, WAITING_DYNAMICS, WAITING_GRIPPER, DONE = "idle", "waiting for dynamics", "waiting for the gripper", "done"
+#: How often the loop checks its time-outs and its peers, seconds.
+TICK_PERIOD_S = 0.25
 
 
 class PlannerNode(Node):
-    def __init__(self):
+    def __init__(self, argv: list[str] | None = None):
         super().__init__("planner_node")
-        for name, (default, description) in _PARAMETERS.items():
-            self.declare_parameter(name, default, ParameterDescriptor(description=description))
-        value = lambda name: self.get_parameter(name).value  # noqa: E731
-        self.config = PlannerConfig(task=value("task"), sampler=SamplerConfig(num_candidates=value("num_candidates")))
-        self.rng = np.random.default_rng(value("seed"))
-        self.timeout = value("service_timeout_s")
-        self.gripper_timeout = value("gripper_timeout_s")
-        self.max_actions = value("max_actions")
-        self.camera_height = value("camera_height")
-        self.local_predict = None
-        if value("in_process"):
+        values = declare_parameters(self, PARAMETERS, argv)
+        refuse_unappliable_changes(self, PARAMETERS)
+        self.values = values
+        self.predict_locally = None
+        if values["in_process"]:
+            import torch
+
             from medor_dynamics.predictor import RolloutPredictor, make_model
 
-            self.local_predict = RolloutPredictor(make_model(value("model"), value("checkpoint")))
-        self.camera: PinholeCamera | None = None
-        self.state, self.pending, self.goal_id = IDLE, None, ""
-        self.actions_sent, self.ready_after_ns = 0, 0
-        self.goal_heard_at = 0.0  # monotonic time of the goal, or of its latest status
-        self.create_subscription(ClothMeshMsg, value("mesh_topic"), self.on_mesh, 1)
-        self.create_subscription(CameraInfo, "/camera/depth/camera_info", self.on_camera_info, 1)
-        self.create_subscription(ExecutionStatusMsg, "/gripper/status", self.on_status, 10)
-        # transient local: a watcher or recorder that matches late still gets the last goals (the
-        # executor subscribes volatile, so it never runs an old goal again)
-        self.goal_pub = self.create_publisher(PickPlace, "/medor/pick_place_goal", GOAL_QOS)
-        self.marker_pub = self.create_publisher(MarkerArray, "/medor/markers", 10)
-        self.dynamics = self.create_client(PredictRollouts, "/medor/predict_rollouts")
-        self.create_timer(0.5, self.check_timeout)
-        self.get_logger().info(f"planning {self.config.task} on {value('mesh_topic')} with "
-                               f"{self.config.sampler.num_candidates} candidates")
+            torch.set_num_threads(values["torch_threads"])
+            self.predict_locally = RolloutPredictor(make_model(values["model"], values["checkpoint"]))
+        self.loop = PlannerLoop(self.loop_config(values), np.random.default_rng(values["seed"]), time.monotonic,
+                                dynamics_available=self.predict_locally is not None)
+        self.worker = Worker("planner_node worker")
+        self.intrinsics, self.info_frame, self.pose = None, "", None
+        self.goal_handles: dict[int, object] = {}
+        group = MutuallyExclusiveCallbackGroup()  # callbacks only decode and queue: one at a time is plenty
+        self.create_subscription(ClothMeshMsg, values["mesh_topic"], self.on_mesh, LATCHED_STATE_QOS,
+                                 callback_group=group)
+        self.create_subscription(CameraInfo, CAMERA_INFO_TOPIC, self.on_camera_info, LATCHED_STATE_QOS,
+                                 callback_group=group)
+        self.create_subscription(TransformStamped, CAMERA_POSE_TOPIC, self.on_camera_pose, LATCHED_STATE_QOS,
+                                 callback_group=group)
+        self.decision_pub = self.create_publisher(PlannerDecisionMsg, DECISION_TOPIC, EVENT_QOS)
+        self.marker_pub = self.create_publisher(MarkerArray, MARKERS_TOPIC, LATCHED_STATE_QOS)
+        self.dynamics = None if self.predict_locally else self.create_client(
+            PredictRollouts, PREDICT_ROLLOUTS_SERVICE, callback_group=MutuallyExclusiveCallbackGroup())
+        self.executor_client = None if values["dry_run"] else ActionClient(
+            self, PickPlace, PICK_PLACE_ACTION, callback_group=MutuallyExclusiveCallbackGroup(),
+            goal_service_qos_profile=GOAL_SERVICE_QOS, cancel_service_qos_profile=GOAL_SERVICE_QOS)
+        self.dynamics_watch = PeerWatch(self, DYNAMICS_HEARTBEAT_TOPIC, callback_group=group)
+        self.executor_watch = PeerWatch(self, PICK_PLACE_HEARTBEAT_TOPIC, callback_group=group)
+        self.peers = (self.predict_locally is not None, bool(values["dry_run"]))
+        self.create_timer(TICK_PERIOD_S, self.on_tick, callback_group=group)
+        self.add_post_set_parameters_callback(self.on_parameters_set)
+        self.get_logger().info(f"planning {values['task']} on {values['mesh_topic']} with "
+                               f"{values['num_candidates']} candidates" + (" (dry run)" if values["dry_run"] else ""))
 
-    def on_camera_info(self, msg: CameraInfo) -> None:
+    @staticmethod
+    def loop_config(values: dict) -> LoopConfig:
+        planner = PlannerConfig(task=values["task"], sampler=SamplerConfig(num_candidates=values["num_candidates"]))
+        limits = MeshLimits(max_vertices=values["max_vertices"], max_abs_coordinate=values["max_abs_coordinate"])
+        return LoopConfig(planner=planner, limits=limits, rollouts_timeout_s=values["rollouts_timeout_s"],
+                          goal_timeout_s=values["goal_timeout_s"], retry_delay_s=values["retry_delay_s"],
+                          max_actions=values["max_actions"], dry_run=values["dry_run"], method=values["method"])
+
+    # -- the worker runs the loop ----------------------------------------------------------------
+    def post(self, event) -> None:
+        self.worker.submit(self.handle_event, event)
+
+    def handle_event(self, event) -> None:
         try:
-            self.camera = PinholeCamera(codecs.intrinsics_from_camera_info(msg), top_down_pose(self.camera_height))
-        except InvalidDataError as error:
-            self.get_logger().warning(f"dropped a CameraInfo: {error}")
+            for command in self.loop.handle(event):
+                self.carry_out(command)
+        except Exception:  # noqa: BLE001 - a bug must be seen in the log, and the node go on
+            self.get_logger().error(f"while handling {type(event).__name__}:\n{traceback.format_exc()}")
 
-    def on_mesh(self, msg: ClothMeshMsg) -> None:
-        if self.state != IDLE or self.camera is None:
+    def carry_out(self, command) -> None:
+        if isinstance(command, events.Log):
+            self.log(command.level, command.text)
+        elif isinstance(command, events.RequestRollouts):
+            self.request_rollouts(command)
+        elif isinstance(command, events.SendGoal):
+            self.send_goal(command)
+        elif isinstance(command, events.CancelGoal):
+            handle = self.goal_handles.pop(command.request_id, None)
+            if handle is not None:
+                handle.cancel_goal_async()
+        elif isinstance(command, events.PublishDecision):
+            self.decision_pub.publish(codecs.planner_decision_to_msg(command.decision))
+        elif isinstance(command, events.PublishPlan):
+            self.marker_pub.publish(self.markers(command.plan, command.frame_id))
+
+    def log(self, level: str, text: str) -> None:
+        # one call site per severity: rclpy refuses a call site whose severity changes
+        if level == "error":
+            self.get_logger().error(text)
+        elif level == "warning":
+            self.get_logger().warning(text)
+        else:
+            self.get_logger().info(text)
+
+    def request_rollouts(self, command: events.RequestRollouts) -> None:
+        request_id = command.request_id
+        if self.predict_locally is not None:  # in-process: this is the worker thread already
+            try:
+                self.handle_event(events.RolloutsDone(request_id, self.predict_locally(command.request)))
+            except Exception as error:  # noqa: BLE001 - reported to the loop as a failed rollout
+                self.handle_event(events.RolloutsDone(request_id, error=f"{type(error).__name__}: {error}"))
             return
+        future = self.dynamics.call_async(codecs.rollout_request_to_msg(command.request))
+        future.add_done_callback(lambda f: self.worker.submit(self.decode_rollouts, request_id, f))
+
+    def decode_rollouts(self, request_id: int, future) -> None:
+        try:
+            result: RolloutResult = codecs.rollout_result_from_response(future.result())
+        except (codecs.RolloutServiceError, InvalidDataError) as error:
+            self.handle_event(events.RolloutsDone(request_id, error=str(error)))
+        except Exception as error:  # noqa: BLE001 - a failed call (e.g. the client was destroyed)
+            self.handle_event(events.RolloutsDone(request_id, error=f"{type(error).__name__}: {error}"))
+        else:
+            self.handle_event(events.RolloutsDone(request_id, result))
+
+    def send_goal(self, command: events.SendGoal) -> None:
+        request_id = command.request_id
+        goal = codecs.pick_place_goal_to_msg(replace(command.action, stamp_ns=self.get_clock().now().nanoseconds))
+        future = self.executor_client.send_goal_async(
+            goal, feedback_callback=lambda _f: self.post(events.GoalFeedback(request_id)))
+        future.add_done_callback(lambda f: self.on_goal_response(request_id, f))
+
+    def on_goal_response(self, request_id: int, future) -> None:
+        handle = future.result() if future.exception() is None else None
+        if handle is None or not handle.accepted:
+            self.post(events.GoalRejected(request_id))
+            return
+        self.goal_handles[request_id] = handle
+        self.post(events.GoalAccepted(request_id, bytes(handle.goal_id.uuid).hex()))
+        handle.get_result_async().add_done_callback(lambda f: self.on_goal_result(request_id, f))
+
+    def on_goal_result(self, request_id: int, future) -> None:
+        self.goal_handles.pop(request_id, None)
+        response = future.result()
+        state = {GoalStatus.STATUS_SUCCEEDED: DecisionState.SUCCEEDED,
+                 GoalStatus.STATUS_CANCELED: DecisionState.CANCELED}.get(response.status, DecisionState.ABORTED)
+        try:
+            result = codecs.pick_place_result_from_msg(response.result)
+        except InvalidDataError as error:
+            self.get_logger().warning(f"a malformed PickPlace result: {error}")
+            result = PickPlaceResult(PickPlaceOutcome.ERROR, f"malformed result: {error}")
+        self.post(events.GoalFinished(request_id, state, result))
+
+    # -- callbacks: decode and queue ---------------------------------------------------------------
+    def on_mesh(self, msg: ClothMeshMsg) -> None:
         try:
             mesh = codecs.cloth_mesh_from_msg(msg)
         except InvalidDataError as error:
             self.get_logger().warning(f"dropped a mesh: {error}")
             return
-        if mesh.stamp_ns <= self.ready_after_ns:
-            return  # taken before the last action finished
-        candidates = sample_actions(mesh, self.camera, self.rng, self.config.sampler)
-        request = rollout_request(mesh, candidates)
-        if self.local_predict is not None:
-            self.finish(mesh, candidates, self.local_predict(request))
-            return
-        if not self.dynamics.service_is_ready():
-            self.get_logger().warning("waiting for /medor/predict_rollouts", throttle_duration_sec=5.0)
-            return
-        self.state = WAITING_DYNAMICS
-        future = self.dynamics.call_async(codecs.rollout_request_to_msg(request))
-        self.pending = (future, time.monotonic(), mesh, candidates)
-        future.add_done_callback(self.on_rollouts)
+        self.post(events.MeshUpdate(mesh))
 
-    def on_rollouts(self, future) -> None:
-        if self.pending is None or self.pending[0] is not future:
-            return  # timed out earlier
-        _, _, mesh, candidates = self.pending
-        self.pending = None
+    def on_camera_info(self, msg: CameraInfo) -> None:
         try:
-            result = codecs.rollout_result_from_response(future.result())
-        except (codecs.RolloutServiceError, InvalidDataError) as error:
-            self.get_logger().error(f"the dynamics service failed: {error}")
-            self.state = IDLE
-            return
-        self.finish(mesh, candidates, result)
-
-    def finish(self, mesh, candidates, result) -> None:
-        chosen = best_plan(mesh, candidates, result, self.config)
-        stamp = self.get_clock().now().nanoseconds
-        action = dataclasses.replace(chosen.action, stamp_ns=stamp)
-        self.goal_pub.publish(codecs.pick_place_to_msg(action))
-        self.marker_pub.publish(self.markers(chosen, mesh.frame_id))
-        self.goal_id, self.state = action.goal_id, WAITING_GRIPPER
-        self.goal_heard_at = time.monotonic()
-        self.actions_sent += 1
-        self.get_logger().info(f"goal {action.goal_id}: pick {np.round(action.pick, 3)} place "
-                               f"{np.round(action.place, 3)}, predicted reward {chosen.reward:.4f} "
-                               f"(no-op {chosen.rewards[-1]:.4f}), {result.compute_time_s:.1f} s of rollouts")
-
-    def on_status(self, msg: ExecutionStatusMsg) -> None:
-        try:
-            status = codecs.execution_status_from_msg(msg)
+            self.intrinsics, self.info_frame = codecs.intrinsics_from_camera_info(msg), msg.header.frame_id
         except InvalidDataError as error:
-            self.get_logger().warning(f"dropped a status: {error}")
+            self.get_logger().warning(f"dropped a CameraInfo: {error}")
             return
-        if self.state != WAITING_GRIPPER or status.goal_id != self.goal_id:
-            return
-        self.goal_heard_at = time.monotonic()
-        if status.is_final:
-            self.ready_after_ns = status.stamp_ns
-            done = self.max_actions and self.actions_sent >= self.max_actions
-            self.state = DONE if done else IDLE
-            self.get_logger().info(f"goal {status.goal_id}: {status.state.name.lower()} {status.reason}")
+        self.update_camera()
 
-    def check_timeout(self) -> None:
-        if self.state == WAITING_DYNAMICS and self.pending and time.monotonic() - self.pending[1] > self.timeout:
-            self.get_logger().error(f"/medor/predict_rollouts did not answer within {self.timeout} s; "
-                                    "planning again on the next mesh")
-            self.pending, self.state = None, IDLE
-        if self.state == WAITING_GRIPPER and time.monotonic() - self.goal_heard_at > self.gripper_timeout:
-            self.get_logger().error(f"goal {self.goal_id}: no /gripper/status for {self.gripper_timeout} s "
-                                    "(no executor, or the goal was lost); planning again on the next mesh")
-            self.actions_sent -= 1  # it never ran
-            self.state = IDLE
+    def on_camera_pose(self, msg: TransformStamped) -> None:
+        try:
+            pose = codecs.camera_pose_from_msg(msg)
+        except InvalidDataError as error:
+            self.get_logger().warning(f"dropped a camera pose: {error}")
+            return
+        if pose.frame_id != WORLD_FRAME:
+            self.get_logger().warning(f"dropped a camera pose in frame {pose.frame_id!r}, not {WORLD_FRAME!r}")
+            return
+        self.pose = pose
+        self.update_camera()
+
+    def update_camera(self) -> None:
+        pose: CameraPose | None = self.pose
+        if self.intrinsics is None or pose is None:
+            return
+        if pose.child_frame_id != self.info_frame:
+            self.get_logger().warning(f"the camera pose is of frame {pose.child_frame_id!r}, the CameraInfo of "
+                                      f"{self.info_frame!r}: waiting for a pose of the CameraInfo's frame",
+                                      throttle_duration_sec=10.0)
+            return
+        self.post(events.CameraUpdate(PinholeCamera(self.intrinsics, pose.world_from_camera)))
+
+    def on_tick(self) -> None:
+        dynamics = self.predict_locally is not None or (
+            self.dynamics.service_is_ready() and (self.dynamics_watch.alive or not self.dynamics_watch.seen))
+        executor = self.values["dry_run"] or (
+            self.executor_client.server_is_ready() and (self.executor_watch.alive or not self.executor_watch.seen))
+        if (dynamics, executor) != self.peers:
+            self.peers = (dynamics, executor)
+            self.post(events.PeersChanged(dynamics, executor))
+        if self.worker.pending() < 2:  # do not let ticks pile up behind a long scoring
+            self.post(events.Tick())
+
+    def on_parameters_set(self, parameters) -> None:
+        self.values = {**self.values, **{p.name: p.value for p in parameters}}
+        config = self.loop_config(self.values)
+        self.worker.submit(self.loop.update_config, config)
 
     def markers(self, chosen: Plan, frame_id: str) -> MarkerArray:
         arrow = Marker(ns="medor_action", id=0, type=Marker.ARROW, action=Marker.ADD)
@@ -185,19 +301,15 @@ class PlannerNode(Node):
         predicted.color.b, predicted.color.g, predicted.color.a = 1.0, 0.5, 0.8
         return MarkerArray(markers=[arrow, predicted])
 
+    def destroy_node(self):
+        self.worker.stop()
+        if self.executor_client is not None:
+            self.executor_client.destroy()
+        return super().destroy_node()
 
-def main(args=None) -> None:
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = PlannerNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+
+def main(args: list[str] | None = None) -> None:
+    sys.exit(run_node(PlannerNode, "planner_node", args))
 
 
 if __name__ == "__main__":

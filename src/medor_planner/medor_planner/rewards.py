@@ -27,18 +27,26 @@ def batched_coverage(positions: np.ndarray, radius: float = COVERAGE_RADIUS_M, c
     xy = torch.as_tensor(positions[..., :2], dtype=torch.float64)
     k = xy.shape[0]
     cell = radius / cells_per_radius
-    origin = xy.reshape(-1, 2).min(dim=0).values - radius - cell
-    size = torch.ceil((xy.reshape(-1, 2).max(dim=0).values + radius + cell - origin) / cell).long() + 1
+    low = xy.reshape(-1, 2).min(dim=0).values - radius - cell
+    high = xy.reshape(-1, 2).max(dim=0).values + radius + cell
+    if half_extent is not None:  # the raster spans the workspace at most, however far a vertex lies
+        low, high = low.clamp(-half_extent - cell, half_extent + cell), high.clamp(-half_extent - cell,
+                                                                                   half_extent + cell)
+        high = torch.maximum(high, low)
+    origin = low
+    size = torch.ceil((high - origin) / cell).long() + 1
     reach = cells_per_radius  # a cell further away has its centre beyond the radius of any point of the base cell
     offsets = torch.stack(torch.meshgrid(torch.arange(-reach, reach + 1), torch.arange(-reach, reach + 1),
                                          indexing="ij"), dim=-1).reshape(-1, 2)
     # keep the offsets whose cell centre can lie within the radius of some point of the base cell
     nearest = (offsets.abs() - 0.5).clamp_min(0.0)  # centre minus point lies in (d - 0.5, d + 0.5] cells
     offsets = offsets[(nearest ** 2).sum(dim=1) <= cells_per_radius ** 2]
-    base = torch.floor((xy - origin) / cell).long()  # (K, N, 2)
+    # (K, N, 2); clamped so that a vertex far outside the raster cannot overflow the cell index
+    base = torch.floor(((xy - origin) / cell).clamp(-reach - 2, float(size.max()) + reach + 2)).long()
     cells = base[:, :, None, :] + offsets  # (K, N, S, 2)
     centres = origin + (cells + 0.5) * cell
     inside = ((centres - xy[:, :, None, :]) ** 2).sum(-1) <= radius * radius
+    inside &= ((cells >= 0) & (cells < size)).all(dim=-1)
     if half_extent is not None:
         inside &= (centres.abs() <= half_extent).all(dim=-1)
     candidate = torch.arange(k)[:, None, None].expand_as(inside)

@@ -17,6 +17,7 @@ import numpy as np
 
 from medor_core.camera import PinholeCamera
 from medor_core.types import ClothMesh
+from medor_core.workspace import WORKSPACE_HALF_EXTENT_M
 
 
 @dataclass(frozen=True)
@@ -26,7 +27,7 @@ class SamplerConfig:
     bbox_margin_px: float = 30.0
     margin_reference_width: int = 720
     distance_range: tuple[float, float] = (0.05, 0.2)  # m
-    workspace_half_extent: float = 0.25  # m: places are clipped into the table workspace (0.53 m)
+    workspace_half_extent: float = WORKSPACE_HALF_EXTENT_M  # places are clipped into the workspace
 
 
 @dataclass(frozen=True, eq=False)

@@ -14,7 +14,8 @@ Shard ``k`` of a category holds trajectories ``[k * shard_size, (k + 1) * shard_
 written to a hidden temporary file and renamed into place, so a kill at any moment leaves only
 whole shards visible; a restart skips the shards that exist, removes stale temporary files and
 produces the rest. ``manifest.json`` (rewritten atomically after every shard) lists the shards and
-the collection settings; a restart with other settings is refused.
+the collection settings; a restart with other settings is refused. The format itself (trajectory,
+shards, manifest) is ``medor_core.dataset``, which training reads without the simulator.
 """
 
 from __future__ import annotations
@@ -22,16 +23,24 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing
-import os
 import sys
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from medor_core.camera import PinholeCamera
+from medor_core.dataset import (
+    MANIFEST,
+    Trajectory,
+    read_manifest,
+    read_shard,
+    shard_name,
+    write_manifest,
+    write_shard,
+)
 from medor_core.types import CATEGORIES
 from medor_sim_bridge.camera_render import render
 from medor_sim_bridge.episodes import EpisodeParams, random_initial_state, random_pick
@@ -42,9 +51,6 @@ from medor_sim_bridge.world import (
     WorldConfig,
     make_world,
 )
-
-MANIFEST = "manifest.json"
-FORMAT_VERSION = 1
 
 
 @dataclass(frozen=True)
@@ -72,43 +78,6 @@ class CollectConfig:
         data = asdict(self)
         data["categories"] = list(self.categories)
         return data
-
-
-@dataclass(frozen=True, eq=False)
-class Trajectory:
-    """One trajectory; T = length, S = frames per action (every 0.05 s), V / M sim / planning vertices.
-
-    rest_positions (V, 3), faces (F, 3), canonical_coords (V, 3): the garment instance;
-    planning_rest (M, 3), planning_faces (G, 3), registration (M,): its planning mesh;
-    depth (T, H, W) float32 m, mask (T, H, W) bool, canonical_image (T, H, W, 3) float16 (NaN off cloth);
-    sim_positions (T, V, 3), planning_positions (T, M, 3) float32 at each frame;
-    picks, places (T, 3); picked_vertex (T,) sim index; picked_planning_vertex (T,);
-    action_planning_positions (T, S, M, 3) and action_picker (T, S, 3, NaN after release).
-    """
-
-    category: str
-    index: int
-    attempt: int
-    rest_positions: np.ndarray
-    faces: np.ndarray
-    canonical_coords: np.ndarray
-    planning_rest: np.ndarray
-    planning_faces: np.ndarray
-    registration: np.ndarray
-    depth: np.ndarray
-    mask: np.ndarray
-    canonical_image: np.ndarray
-    sim_positions: np.ndarray
-    planning_positions: np.ndarray
-    picks: np.ndarray
-    places: np.ndarray
-    picked_vertex: np.ndarray
-    picked_planning_vertex: np.ndarray
-    action_planning_positions: np.ndarray
-    action_picker: np.ndarray
-
-
-_ARRAY_FIELDS = [f.name for f in fields(Trajectory) if f.name not in ("category", "index", "attempt")]
 
 
 def planner_style_action(positions: np.ndarray, mask: np.ndarray, depth: np.ndarray, camera: PinholeCamera,
@@ -163,35 +132,7 @@ def collect_trajectory(world, camera: PinholeCamera, config: CollectConfig, cate
     raise SimulationDivergedError(f"{category} trajectory {index}: diverged in all {config.max_attempts} attempts")
 
 
-# --- shards ------------------------------------------------------------------------------------
-
-def shard_name(category: str, shard: int) -> str:
-    return f"{category.lower()}-{shard:05d}.npz"
-
-
-def write_shard(path: Path, trajectories: list[Trajectory]) -> None:
-    """Atomically write ``trajectories`` to ``path`` (hidden temporary file, then rename)."""
-    arrays = {"meta": np.array(json.dumps([{"category": t.category, "index": t.index, "attempt": t.attempt}
-                                           for t in trajectories]))}
-    for j, trajectory in enumerate(trajectories):
-        for name in _ARRAY_FIELDS:
-            arrays[f"{j}.{name}"] = getattr(trajectory, name)
-    tmp = path.with_name(f".{path.name}.tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, path)
-
-
-def read_shard(path: str | Path) -> list[Trajectory]:
-    with np.load(path) as data:
-        meta = json.loads(str(data["meta"]))
-        return [Trajectory(category=m["category"], index=m["index"], attempt=m["attempt"],
-                           **{name: data[f"{j}.{name}"] for name in _ARRAY_FIELDS}) for j, m in enumerate(meta)]
-
-
-def read_dataset(directory: str | Path) -> list[Trajectory]:
-    manifest = json.loads((Path(directory) / MANIFEST).read_text())
-    return [t for shard in manifest["shards"] for t in read_shard(Path(directory) / shard["file"])]
-
+# --- collection ----------------------------------------------------------------------------------
 
 def _planned_shards(config: CollectConfig) -> list[tuple[str, int, int, int]]:
     """(category, shard, first index, count) for the whole collection."""
@@ -202,16 +143,14 @@ def _planned_shards(config: CollectConfig) -> list[tuple[str, int, int, int]]:
     return plan
 
 
-def write_manifest(directory: Path, config: CollectConfig) -> dict:
+def update_manifest(directory: Path, config: CollectConfig) -> dict:
+    """Rewrite the manifest with the shards present now; returns it."""
     shards = [{"file": shard_name(c, s), "category": c, "first_index": first, "count": n}
               for c, s, first, n in _planned_shards(config) if (directory / shard_name(c, s)).exists()]
-    manifest = {"format": FORMAT_VERSION, "config": config.to_json(), "shards": shards,
-                "trajectories": sum(s["count"] for s in shards),
+    manifest = {"config": config.to_json(), "shards": shards, "trajectories": sum(s["count"] for s in shards),
                 "complete": len(shards) == len(_planned_shards(config))}
-    tmp = directory / f".{MANIFEST}.tmp"
-    tmp.write_text(json.dumps(manifest, indent=1))
-    os.replace(tmp, directory / MANIFEST)
-    return manifest
+    write_manifest(directory, manifest)
+    return read_manifest(directory)
 
 
 def check_resumable(directory: Path, config: CollectConfig) -> None:
@@ -258,7 +197,7 @@ def collect(directory: str | Path, config: CollectConfig, workers: int = 1, prog
         stale.unlink()
     jobs = [(c, s, first, n, str(directory)) for c, s, first, n in _planned_shards(config)
             if not (directory / shard_name(c, s)).exists()]
-    manifest = write_manifest(directory, config)
+    manifest = update_manifest(directory, config)
     bar = tqdm(total=sum(n for *_, n in _planned_shards(config)), initial=manifest["trajectories"], unit="traj", disable=not progress, smoothing=0.1)
     if jobs:
         if workers <= 1:
@@ -269,7 +208,7 @@ def collect(directory: str | Path, config: CollectConfig, workers: int = 1, prog
             results = pool.imap_unordered(_produce_shard, jobs)
         for _, count in results:
             bar.update(count)
-            manifest = write_manifest(directory, config)
+            manifest = update_manifest(directory, config)
         if workers > 1:
             pool.close()
             pool.join()
@@ -284,7 +223,7 @@ def preview(directory: str | Path, path: str | Path, frames: int = 5) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    manifest = json.loads((Path(directory) / MANIFEST).read_text())
+    manifest = read_manifest(directory)
     trajectory = read_shard(Path(directory) / manifest["shards"][0]["file"])[0]
     count = min(frames, len(trajectory.depth))
     fig, axes = plt.subplots(count, 3, figsize=(7.5, 2.5 * count), squeeze=False)

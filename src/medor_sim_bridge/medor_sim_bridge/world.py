@@ -229,11 +229,16 @@ class ClothWorld(abc.ABC):
     def pick_and_place(self, pick: np.ndarray, place: np.ndarray, params: PrimitiveParams = PrimitiveParams(),
                        on_step=None) -> PickPlaceResult:
         """Execute the primitive; returns the trajectory sampled every ``record_interval`` s.
-        ``on_step(positions)`` is called after every control step when given (benchmarks)."""
+
+        ``on_step(step, total, picker)`` is called after every control step when given: ``step`` of
+        ``total`` (move steps, then settle steps), ``picker`` the picker's target (3,) or None once it
+        has released. An exception it raises during the move (a canceled goal) releases the cloth
+        and propagates, without the settle."""
         pick, place = np.asarray(pick, np.float64), np.asarray(place, np.float64)
         nearest, grabbed = self.vertices_to_grab(pick, params)
         start = self.positions()[nearest]
         record_every = max(1, int(round(params.record_interval / params.control_dt)))
+        total = params.move_steps + params.settle_steps
         frames, picker = [self.positions().astype(np.float32)], [start.astype(np.float32)]
         self._attach(grabbed, start)
         try:
@@ -241,7 +246,7 @@ class ClothWorld(abc.ABC):
                 target = start + (place - start) * k / params.move_steps
                 self.advance(params.control_dt, target)
                 if on_step is not None:
-                    on_step(self.positions())
+                    on_step(k, total, target)
                 if k % record_every == 0:
                     frames.append(self.positions().astype(np.float32))
                     picker.append(target.astype(np.float32))
@@ -250,7 +255,7 @@ class ClothWorld(abc.ABC):
         for k in range(1, params.settle_steps + 1):
             self.advance(params.control_dt)
             if on_step is not None:
-                on_step(self.positions())
+                on_step(params.move_steps + k, total, None)
             if (params.move_steps + k) % record_every == 0:
                 frames.append(self.positions().astype(np.float32))
                 picker.append(np.full(3, np.nan, np.float32))

@@ -1,4 +1,5 @@
-# dynamics_node parameters (python -m medor_dynamics.dynamics_node --ros-args --params-file config/dynamics.yaml).
+# dynamics_node parameters: python -m medor_dynamics.dynamics_node --ros-args --params-file <this file>
+# (installed as share/medor_dynamics/config/dynamics.yaml). Ranges and meanings: dynamics_node.py PARAMETERS.
 dynamics_node:
   ros__parameters:
     model: xpbd          # xpbd (no weights) | gnn
@@ -8,7 +9,11 @@ dynamics_node:
     chunk_size: 512
     pull_steps: 10       # reference code: 10 pull + 6 settle model steps of 0.05 s
     settle_steps: 6
-    max_actions: 2048
+    max_actions: 1024    # larger requests are refused at once (the planner sends 501)
+    max_vertices: 2000
+    max_vertex_rollouts: 600000  # K x N: bounds the time of an accepted request
+    max_steps: 50
+    max_abs_coordinate: 10.0
     torch_threads: 1
     compile: false       # gnn only: torch.compile at start-up (11-35 s on 2 cores); with dtype bfloat16,
                          # chunk_size 16 and torch_threads 2 the fastest on a 2-core CPU (README)

@@ -1,0 +1,1 @@
+"""Runners of the MEDOR graph: medor-graph, medor-record, medor-replay (DESIGN.md section 1)."""

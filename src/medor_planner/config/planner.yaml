@@ -1,0 +1,20 @@
+# planner_node parameters: python -m medor_planner.planner_node --ros-args --params-file <this file>
+# (installed as share/medor_planner/config/planner.yaml). Ranges and meanings: planner_node.py PARAMETERS.
+planner_node:
+  ros__parameters:
+    mesh_topic: /medor/mesh      # /sim/cloth_state: oracle perception (ground-truth mesh)
+    task: flattening             # flattening | canonicalization
+    num_candidates: 500          # paper: 500 + a no-op (may change at run time)
+    seed: 0
+    method: medor                # carried by goals and /medor/decision
+    in_process: false            # true: run the rollout engine here instead of calling dynamics_node
+    model: xpbd                  # in-process model: xpbd | gnn
+    checkpoint: ""
+    torch_threads: 1
+    rollouts_timeout_s: 120.0
+    goal_timeout_s: 300.0        # give up on a goal that has heard nothing (response, feedback, result) this long
+    retry_delay_s: 1.0
+    max_actions: 0               # 0 = keep planning
+    dry_run: false               # plan and publish /medor/decision without sending goals (replaying a bag)
+    max_vertices: 2000
+    max_abs_coordinate: 1.0
