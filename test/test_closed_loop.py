@@ -1,6 +1,8 @@
 """Sim in the loop: sim_node, dynamics_node (XPBD) and planner_node as three processes (started by
-medor-graph) close the loop on a folded-in-half square sheet: the planner's best of 500 candidate
-pick-and-places, executed by the simulator, uncovers part of the folded half.
+medor-graph, sim_node with its default ``idle_publish_hz: 0``: frames only on events, so every
+decision starts from the frame the last action's result named) close the loop on a folded-in-half
+square sheet: the planner's best of 500 candidate pick-and-places, executed by the simulator,
+uncovers part of the folded half.
 
 Measured NI after one action with K = 500: +0.11 to +0.21 over 8 runs; with K = 100 it is
 -0.16 to +0.03, so the bar below fails when the planner ranks candidates no better than a small
@@ -15,9 +17,9 @@ import sys
 
 
 def test_one_planned_pick_and_place_improves_the_coverage_of_a_folded_sheet(tmp_path):
-    command = [sys.executable, "-m", "medor_planner.graph_runner", "--category", "Sheet", "--seed", "1",
+    command = [sys.executable, "-m", "medor_bringup.graph", "--category", "Sheet", "--seed", "1",
                "--initial-state-mode", "folded", "--actions", "1", "--candidates", "500", "--model", "xpbd",
-               "--timeout", "240", "--out", str(tmp_path)]
+               "--timeout", "240", "--out", str(tmp_path), "--no-record", "--sim-param", "idle_publish_hz:=0.0"]
     result = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stdout + result.stderr
     summary = json.loads((tmp_path / "summary.json").read_text())
@@ -31,8 +33,8 @@ def test_one_planned_pick_and_place_improves_the_coverage_of_a_folded_sheet(tmp_
 
 
 def test_medor_graph_passes_dynamics_parameters_through(tmp_path):
-    command = [sys.executable, "-m", "medor_planner.graph_runner", "--category", "Sheet", "--actions", "1",
-               "--model", "xpbd", "--out", str(tmp_path)]
+    command = [sys.executable, "-m", "medor_bringup.graph", "--category", "Sheet", "--actions", "1",
+               "--model", "xpbd", "--out", str(tmp_path), "--no-record"]
     bad = subprocess.run(command + ["--dynamics-param", "compile"], capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "expected NAME:=VALUE" in bad.stderr
     # dynamics_node refuses compile with xpbd at start-up, and medor-graph reports why it stopped

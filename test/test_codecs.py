@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
+from medor_msgs import action as medor_action
 from medor_msgs import msg as medor_msg
 from medor_msgs import srv as medor_srv
 from rclpy.serialization import deserialize_message, serialize_message
@@ -26,10 +27,15 @@ from medor_core.types import (
     DepthFrame,
     EpisodeRequest,
     EpisodeResult,
-    ExecutionState,
-    ExecutionStatus,
+    CameraPose,
+    DecisionState,
     InvalidDataError,
     PickPlaceAction,
+    PickPlaceFeedback,
+    PickPlaceOutcome,
+    PickPlacePhase,
+    PickPlaceResult,
+    PlannerDecision,
     RolloutRequest,
     RolloutResult,
 )
@@ -90,24 +96,67 @@ def test_cloth_mesh_round_trip(mesh):
     assert decoded.positions.dtype == np.float32 and decoded.faces.dtype == np.int64
 
 
-@given(pick=hnp.arrays(np.float32, 3, elements=coordinate), place=hnp.arrays(np.float32, 3, elements=coordinate),
-       goal_id=ros_text(30), lift=st.floats(0, 1, width=32), move=st.integers(0, 1000),
-       settle=st.integers(0, 1000), vertex=st.integers(-1, 10_000),
-       reward=st.one_of(st.just(float("nan")), st.floats(-1e6, 1e6, width=32)),
-       method=st.sampled_from(["", "medor", "oracle", "random"]), stamp=stamps)
-def test_pick_place_round_trip(pick, place, goal_id, lift, move, settle, vertex, reward, method, stamp):
-    action = PickPlaceAction(pick=pick, place=place, goal_id=goal_id, lift_height=lift, num_move_steps=move,
-                             num_settle_steps=settle, pick_vertex=vertex, predicted_reward=reward, method=method,
-                             stamp_ns=stamp)
-    assert codecs.pick_place_from_msg(wire(codecs.pick_place_to_msg(action))) == action
+points = hnp.arrays(np.float32, 3, elements=coordinate)
+rewards = st.one_of(st.just(float("nan")), st.floats(-1e6, 1e6, width=32))
+methods = st.sampled_from(["", "medor", "oracle", "random"])
 
 
-@given(goal_id=ros_text(30), state=st.sampled_from(list(ExecutionState)), reason=ros_text(80),
-       stamp=stamps)
-def test_execution_status_round_trip(goal_id, state, reason, stamp):
-    status = ExecutionStatus(goal_id=goal_id, state=state, reason=reason, stamp_ns=stamp)
-    decoded = codecs.execution_status_from_msg(wire(codecs.execution_status_to_msg(status)))
-    assert decoded == status and isinstance(decoded.state, ExecutionState)
+@st.composite
+def pick_place_actions(draw) -> PickPlaceAction:
+    return PickPlaceAction(pick=draw(points), place=draw(points), pick_vertex=draw(st.integers(-1, 10_000)),
+                           predicted_reward=draw(rewards), method=draw(methods), frame_id=draw(frame_ids),
+                           stamp_ns=draw(stamps))
+
+
+@given(pick_place_actions())
+def test_pick_place_goal_round_trip(action):
+    assert codecs.pick_place_goal_from_msg(wire(codecs.pick_place_goal_to_msg(action))) == action
+
+
+@given(outcome=st.sampled_from(list(PickPlaceOutcome)), reason=ros_text(80), stamp=stamps)
+def test_pick_place_result_round_trip(outcome, reason, stamp):
+    result = PickPlaceResult(outcome, reason, stamp)
+    decoded = codecs.pick_place_result_from_msg(wire(codecs.pick_place_result_to_msg(result)))
+    assert decoded == result and isinstance(decoded.outcome, PickPlaceOutcome)
+
+
+@given(phase=st.sampled_from(list(PickPlacePhase)), picker=st.one_of(points, st.just(np.full(3, np.nan, np.float32))),
+       progress=st.floats(0, 1, width=32))
+def test_pick_place_feedback_round_trip(phase, picker, progress):
+    decoded = codecs.pick_place_feedback_from_msg(wire(codecs.pick_place_feedback_to_msg(
+        PickPlaceFeedback(phase, picker, progress))))
+    assert decoded.phase == phase and decoded.progress == progress
+    np.testing.assert_array_equal(decoded.picker_position, picker)
+
+
+@given(action=pick_place_actions(), index=st.integers(0, 2**32 - 1), noop=rewards, k=st.integers(0, 5000),
+       source=st.sampled_from(("",) + MESH_SOURCES), goal_id=st.text("0123456789abcdef", max_size=32),
+       seconds=st.lists(st.floats(0, 1e4, width=32), min_size=4, max_size=4),
+       state=st.sampled_from(list(DecisionState)), outcome=st.sampled_from(list(PickPlaceOutcome)),
+       reason=ros_text(40), first=stamps)
+def test_planner_decision_round_trip(action, index, noop, k, source, goal_id, seconds, state, outcome, reason, first):
+    decision = PlannerDecision(index=index, action=action, noop_reward=noop, num_candidates=k, mesh_source=source,
+                               goal_id=goal_id, sampling_s=seconds[0], rollouts_s=seconds[1], scoring_s=seconds[2],
+                               execution_s=seconds[3], state=state, outcome=outcome, reason=reason,
+                               first_frame_stamp_ns=first, stamp_ns=action.stamp_ns)
+    decoded = codecs.planner_decision_from_msg(wire(codecs.planner_decision_to_msg(decision)))
+    assert decoded.action == action
+    for name in ("index", "num_candidates", "mesh_source", "goal_id", "sampling_s", "rollouts_s", "scoring_s",
+                 "execution_s", "state", "outcome", "reason", "first_frame_stamp_ns", "stamp_ns"):
+        assert getattr(decoded, name) == getattr(decision, name), name
+    assert decoded.noop_reward == noop or (math.isnan(noop) and math.isnan(decoded.noop_reward))
+
+
+@given(yaw=st.floats(-math.pi, math.pi), tilt=st.floats(-0.5, 0.5), xyz=hnp.arrays(np.float64, 3, elements=coordinate))
+def test_camera_pose_round_trip(yaw, tilt, xyz):
+    from scipy.spatial.transform import Rotation
+
+    pose = np.eye(4)
+    pose[:3, :3] = Rotation.from_euler("zx", [yaw, tilt]).as_matrix() @ np.diag([1.0, -1.0, -1.0])
+    pose[:3, 3] = xyz
+    decoded = codecs.camera_pose_from_msg(wire(codecs.camera_pose_to_msg(CameraPose(pose, child_frame_id="cam"))))
+    np.testing.assert_allclose(decoded.world_from_camera, pose, atol=1e-9)
+    assert (decoded.frame_id, decoded.child_frame_id) == ("world", "cam")
 
 
 @st.composite
@@ -121,7 +170,6 @@ def rollout_requests(draw) -> RolloutRequest:
         pick_vertices=draw(st.none() | hnp.arrays(np.int64, (k,), elements=st.integers(0, mesh.num_vertices - 1))),
         num_pull_steps=draw(st.integers(0, 50)),
         num_settle_steps=draw(st.integers(0, 50)),
-        lift_height=draw(st.floats(0, 0.5, width=32)),
     )
 
 
@@ -135,8 +183,7 @@ def test_rollout_request_round_trip(request):
         assert decoded.pick_vertices is None
     else:
         np.testing.assert_array_equal(decoded.pick_vertices, request.pick_vertices)
-    assert (decoded.num_pull_steps, decoded.num_settle_steps, decoded.lift_height) == (
-        request.num_pull_steps, request.num_settle_steps, request.lift_height)
+    assert (decoded.num_pull_steps, decoded.num_settle_steps) == (request.num_pull_steps, request.num_settle_steps)
 
 
 @given(final=hnp.arrays(np.float32, hnp.array_shapes(min_dims=3, max_dims=3, min_side=1, max_side=8).map(
@@ -260,24 +307,45 @@ def test_message_format_error_is_a_value_error():
 
 
 @pytest.mark.parametrize("field", ["pick", "place"])
-def test_pick_place_with_nan_point_is_rejected(field):
-    msg = codecs.pick_place_to_msg(PickPlaceAction(pick=np.zeros(3), place=np.ones(3)))
+def test_pick_place_goal_with_nan_point_is_rejected(field):
+    msg = codecs.pick_place_goal_to_msg(PickPlaceAction(pick=np.zeros(3), place=np.ones(3)))
     getattr(msg, field).y = math.nan
     with pytest.raises(MessageFormatError, match=f"{field}: contains 1 non-finite"):
-        codecs.pick_place_from_msg(msg)
+        codecs.pick_place_goal_from_msg(msg)
 
 
-def test_pick_place_with_negative_lift_is_rejected():
-    msg = codecs.pick_place_to_msg(PickPlaceAction(pick=np.zeros(3), place=np.ones(3)))
-    msg.lift_height = -0.1
-    with pytest.raises(MessageFormatError, match="lift_height"):
-        codecs.pick_place_from_msg(msg)
+def test_pick_place_goal_with_infinite_reward_is_rejected():
+    msg = codecs.pick_place_goal_to_msg(PickPlaceAction(pick=np.zeros(3), place=np.ones(3)))
+    msg.predicted_reward = math.inf
+    with pytest.raises(MessageFormatError, match="predicted_reward"):
+        codecs.pick_place_goal_from_msg(msg)
 
 
-def test_execution_status_with_unknown_state_is_rejected():
-    msg = medor_msg.ExecutionStatus(goal_id="g", state=9)
-    with pytest.raises(MessageFormatError, match="state: 9 is not an ExecutionState"):
-        codecs.execution_status_from_msg(msg)
+def test_pick_place_result_with_unknown_outcome_is_rejected():
+    msg = medor_action.PickPlace.Result(outcome=42)
+    with pytest.raises(MessageFormatError, match="outcome: 42 is not a PickPlaceOutcome"):
+        codecs.pick_place_result_from_msg(msg)
+
+
+def test_camera_pose_without_a_unit_quaternion_is_rejected():
+    msg = codecs.camera_pose_to_msg(CameraPose(np.eye(4)))
+    msg.transform.rotation.w = 0.0
+    with pytest.raises(MessageFormatError, match="not a unit quaternion"):
+        codecs.camera_pose_from_msg(msg)
+
+
+def test_strings_with_nul_are_refused_before_they_are_cut_short_on_the_wire():
+    with pytest.raises(InvalidDataError, match="NUL"):
+        EpisodeRequest(category="Shirt\x00")
+    with pytest.raises(InvalidDataError, match="NUL"):
+        PickPlaceAction(pick=np.zeros(3), place=np.zeros(3), method="a\x00b")
+
+
+def test_a_seed_beyond_32_bits_arrives_intact_and_is_refused():
+    msg = codecs.episode_request_to_msg(EpisodeRequest())
+    msg.seed = 2**32  # uint64 on the wire: no wrap-around to 0
+    with pytest.raises(MessageFormatError, match="seed: must lie in"):
+        codecs.episode_request_from_msg(wire(msg))
 
 
 def rollout_msg(k: int = 2) -> medor_srv.PredictRollouts.Request:

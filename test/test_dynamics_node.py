@@ -10,15 +10,18 @@ import time
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT, stop_process
+from conftest import stop_process
 
-NODE = [sys.executable, "-m", "medor_dynamics.dynamics_node", "--ros-args", "--params-file",
-        str(REPO_ROOT / "config" / "dynamics.yaml")]
+
+def node_command() -> list[str]:
+    from medor_bringup.processes import node_command
+
+    return node_command("dynamics_node", {})
 
 
 @pytest.fixture
 def node_process():
-    process = subprocess.Popen(NODE + ["-p", "pull_steps:=3", "-p", "settle_steps:=2"],
+    process = subprocess.Popen(node_command() + ["-p", "pull_steps:=3", "-p", "settle_steps:=2"],
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     yield process
     stop_process(process)
@@ -66,6 +69,15 @@ def test_dynamics_node_answers_and_refuses_bad_requests(node_process, ros_contex
         faceless = codecs.rollout_request_to_msg(request)
         faceless.mesh.faces = np.zeros(0, np.uint32)
         bad.append((faceless, "no faces"))
+        endless = codecs.rollout_request_to_msg(request)
+        endless.num_pull_steps = 2**32 - 1  # accepted unchecked, it hung the node for good
+        bad.append((endless, "exceeds max_steps"))
+        many = codecs.rollout_request_to_msg(RolloutRequest(mesh=sheet, picks=np.zeros((2048, 3)),
+                                                            places=np.zeros((2048, 3))))
+        bad.append((many, "exceeds max_actions"))
+        far = codecs.rollout_request_to_msg(request)
+        far.places = np.full(9, 1e30, np.float32)
+        bad.append((far, "beyond max_abs_coordinate"))
         for message, reason in bad:
             response = call(executor, client, message)
             assert not response.success and reason in response.error, response.error
@@ -77,12 +89,22 @@ def test_dynamics_node_answers_and_refuses_bad_requests(node_process, ros_contex
 
 def test_a_missing_checkpoint_fails_at_start_up_naming_the_file(tmp_path):
     missing = tmp_path / "nope.pt"
-    result = subprocess.run(NODE + ["-p", "model:=gnn", "-p", f"checkpoint:={missing}"], capture_output=True,
+    result = subprocess.run(node_command() + ["-p", "model:=gnn", "-p", f"checkpoint:={missing}"], capture_output=True,
                             text=True, timeout=60)
     assert result.returncode == 2 and str(missing) in result.stderr
 
 
+@pytest.mark.parametrize("override, words", [
+    ("model:=lstm", "parameter 'model' = 'lstm' (from -p model:=lstm): not one of ('xpbd', 'gnn')"),
+    ("chunk_size:=0", "parameter 'chunk_size' (from -p chunk_size:=0): outside [1, 4096]"),
+    ("torch_threads:=two", "parameter 'torch_threads' (from -p torch_threads:=two): expected an integer"),
+])
+def test_a_bad_parameter_fails_at_start_up_naming_it_its_value_and_source(override, words):
+    result = subprocess.run(node_command() + ["-p", override], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and "dynamics_node: error: " + words in result.stderr, result.stderr
+
+
 def test_compile_with_the_xpbd_model_fails_at_start_up_naming_the_parameter():
-    result = subprocess.run(NODE + ["-p", "model:=xpbd", "-p", "compile:=true"], capture_output=True,
+    result = subprocess.run(node_command() + ["-p", "model:=xpbd", "-p", "compile:=true"], capture_output=True,
                             text=True, timeout=60)
     assert result.returncode == 2 and "compile: only model 'gnn'" in result.stderr

@@ -1,79 +1,88 @@
-"""planner_node in its own process: it plans on the meshes it is sent, logs a dynamics service that
-does not answer in time, and plans again when a goal hears nothing from the gripper."""
+"""planner_node in its own process: its time-outs (a late dynamics service, a goal that hears nothing)
+and its recovery from a dynamics_node or sim_node killed with SIGKILL and restarted."""
 
 from __future__ import annotations
 
 import dataclasses
+import signal
 import subprocess
-import sys
 import time
 
+import numpy as np
 import pytest
 
-from conftest import REPO_ROOT, spin_until, stop_process
+from conftest import spin_until, stop_process
 
 
 def start_planner(overrides: dict) -> subprocess.Popen:
-    command = [sys.executable, "-m", "medor_planner.planner_node", "--ros-args", "--params-file",
-               str(REPO_ROOT / "config" / "planner.yaml"), "-p", "mesh_topic:=/test/mesh", "-p", "num_candidates:=20"]
-    for key, value in overrides.items():
-        command += ["-p", f"{key}:={value}"]
-    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    from medor_bringup.processes import node_command
+
+    params = {"mesh_topic": "/test/mesh", "num_candidates": 20, **overrides}
+    return subprocess.Popen(node_command("planner_node", params), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+
+
+class Feeder:
+    """A test node that latches the camera and a resting test sheet (as the simulator would) and records the
+    planner's decisions and /rosout lines."""
+
+    def __init__(self, context):
+        import rclpy
+        from geometry_msgs.msg import TransformStamped
+        from medor_msgs.msg import ClothMesh, PlannerDecision
+        from rcl_interfaces.msg import Log
+        from rclpy.executors import MultiThreadedExecutor
+        from rclpy.qos import DurabilityPolicy, QoSProfile
+        from sensor_msgs.msg import CameraInfo
+
+        from medor_core import codecs, qos, topics
+        from medor_core.camera import PinholeCamera
+        from medor_core.types import CameraPose
+        from test_xpbd import flat_sheet
+
+        self.node = rclpy.create_node("test_planner_node", context=context)
+        self.executor = MultiThreadedExecutor(num_threads=8, context=context)
+        self.executor.add_node(self.node)
+        self.decisions, self.logs = [], []
+        self.node.create_subscription(PlannerDecision, topics.DECISION_TOPIC,
+                                      lambda m: self.decisions.append(codecs.planner_decision_from_msg(m)),
+                                      qos.EVENT_QOS)
+        # transient local, as /rosout is published: lines logged before this subscription matched arrive too
+        rosout_qos = QoSProfile(depth=1000, durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        self.node.create_subscription(Log, "/rosout", lambda m: self.logs.append(m.msg), rosout_qos)
+        self.mesh_pub = self.node.create_publisher(ClothMesh, "/test/mesh", qos.LATCHED_STATE_QOS)
+        info_pub = self.node.create_publisher(CameraInfo, topics.CAMERA_INFO_TOPIC, qos.LATCHED_STATE_QOS)
+        pose_pub = self.node.create_publisher(TransformStamped, topics.CAMERA_POSE_TOPIC, qos.LATCHED_STATE_QOS)
+        camera = PinholeCamera.top_down()
+        info_pub.publish(codecs.camera_info_to_msg(camera.intrinsics))
+        pose_pub.publish(codecs.camera_pose_to_msg(CameraPose(camera.world_from_camera)))
+        self.sheet = flat_sheet(6, 0.1)
+        self.publish_mesh()
+
+    def publish_mesh(self) -> None:
+        from medor_core import codecs
+
+        stamp = self.node.get_clock().now().nanoseconds
+        self.mesh_pub.publish(codecs.cloth_mesh_to_msg(dataclasses.replace(self.sheet, stamp_ns=stamp)))
+
+    def said(self, words: str) -> bool:
+        return any(words in line for line in self.logs)
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
 
 
 @pytest.fixture
-def harness(ros_context):
-    """A node that feeds camera info and a resting test sheet every 0.5 s (as the simulator would)
-    and records the planner's goals and /rosout lines."""
-    import rclpy
-    from medor_msgs.msg import ClothMesh, PickPlace
-    from rcl_interfaces.msg import Log
-    from rclpy.executors import SingleThreadedExecutor
-    from sensor_msgs.msg import CameraInfo
-
-    from medor_core import codecs
-    from medor_core.camera import PinholeCamera
-    from medor_planner.planner_node import GOAL_QOS
-    from test_xpbd import flat_sheet
-
-    node = rclpy.create_node("test_planner_node", context=ros_context)
-    executor = SingleThreadedExecutor(context=ros_context)
-    executor.add_node(node)
-    goals, logs = [], []
-    node.create_subscription(PickPlace, "/medor/pick_place_goal", goals.append, GOAL_QOS)
-    node.create_subscription(Log, "/rosout", lambda msg: logs.append(msg.msg), 100)
-    mesh_pub = node.create_publisher(ClothMesh, "/test/mesh", 1)
-    info_pub = node.create_publisher(CameraInfo, "/camera/depth/camera_info", 1)
-    sheet = flat_sheet(6, 0.1)
-    camera = PinholeCamera.top_down(200, 200, 45.0, 0.65)
-
-    def feed():
-        stamp = node.get_clock().now().nanoseconds
-        info_pub.publish(codecs.camera_info_to_msg(camera.intrinsics, "camera_depth_optical_frame", stamp))
-        mesh_pub.publish(codecs.cloth_mesh_to_msg(dataclasses.replace(sheet, stamp_ns=stamp)))
-
-    node.create_timer(0.5, feed)
-    yield node, executor, goals, logs
-    executor.shutdown()
-    node.destroy_node()
+def feeder(ros_context):
+    feeder = Feeder(ros_context)
+    yield feeder
+    feeder.close()
 
 
-def test_a_goal_without_gripper_status_is_logged_and_planned_again(harness):
-    node, executor, goals, logs = harness
-    process = start_planner({"in_process": True, "gripper_timeout_s": 2.0})
-    try:
-        spin_until(executor, lambda: len(goals) >= 2 or process.poll() is not None, 90.0)
-    finally:
-        output = stop_process(process)
-    assert len(goals) >= 2, output
-    assert goals[0].goal_id != goals[1].goal_id
-    assert any("no /gripper/status for 2.0 s" in line for line in logs), output
-
-
-def test_a_dynamics_service_that_does_not_answer_in_time_is_logged(harness):
+def test_a_late_dynamics_service_is_logged_and_the_planner_plans_again(feeder):
     from medor_msgs.srv import PredictRollouts
 
-    node, executor, goals, logs = harness
     calls = []
 
     def late(request, response):
@@ -82,13 +91,71 @@ def test_a_dynamics_service_that_does_not_answer_in_time_is_logged(harness):
         response.success, response.error = False, "too late"
         return response
 
-    node.create_service(PredictRollouts, "/medor/predict_rollouts", late)
-    process = start_planner({"in_process": False, "service_timeout_s": 1.0})
+    feeder.node.create_service(PredictRollouts, "/medor/predict_rollouts", late)
+    process = start_planner({"rollouts_timeout_s": 1.0, "dry_run": True})
     try:
-        said = lambda: any("did not answer within 1.0 s" in line for line in logs)  # noqa: E731
-        spin_until(executor, lambda: (said() and len(calls) >= 2) or process.poll() is not None, 90.0)
+        said = lambda: feeder.said("did not answer within 1.0 s")  # noqa: E731
+        spin_until(feeder.executor, lambda: (said() and len(calls) >= 2) or process.poll() is not None, 90.0)
     finally:
         output = stop_process(process)
     assert said(), output
     assert len(calls) >= 2, "the planner did not plan again after the time-out"
-    assert not goals, "a goal without rollouts"
+    assert not feeder.decisions, "a decision without rollouts"
+
+
+def test_a_goal_that_hears_nothing_is_given_up_and_planned_again(feeder):
+    from medor_msgs.action import PickPlace
+    from rclpy.action import ActionServer, CancelResponse, GoalResponse
+
+    from medor_core.types import DecisionState
+
+    def silent(goal_handle):  # accepts, then says nothing until the planner cancels
+        while not goal_handle.is_cancel_requested:
+            time.sleep(0.05)
+        goal_handle.canceled()
+        return PickPlace.Result()
+
+    server = ActionServer(feeder.node, PickPlace, "/medor/pick_place", execute_callback=silent,
+                          goal_callback=lambda _r: GoalResponse.ACCEPT, cancel_callback=lambda _g: CancelResponse.ACCEPT)
+    process = start_planner({"in_process": True, "goal_timeout_s": 2.0, "retry_delay_s": 0.1})
+    try:
+        lost = lambda: [d for d in feeder.decisions if d.state == DecisionState.LOST]  # noqa: E731
+        spin_until(feeder.executor, lambda: len(lost()) >= 2 or process.poll() is not None, 90.0)
+    finally:
+        output = stop_process(process)
+        server.destroy()
+    assert len(lost()) >= 2, output
+    assert "nothing heard from the executor for 2.0 s" in lost()[0].reason
+    assert lost()[0].index == 0 and lost()[1].index == 1
+
+
+def test_the_planner_recovers_within_seconds_from_a_killed_and_restarted_dynamics_node(feeder, tmp_path):
+    from medor_msgs.srv import PredictRollouts
+
+    from medor_bringup.processes import start_node
+    from medor_core.types import DecisionState
+
+    slow = {"pull_steps": 50, "settle_steps": 50, "chunk_size": 4}  # a request takes several seconds
+    dynamics = start_node("dynamics_node", slow, tmp_path)
+    client = feeder.node.create_client(PredictRollouts, "/medor/predict_rollouts")
+    assert client.wait_for_service(timeout_sec=60.0), dynamics.tail()
+    planner = start_planner({"num_candidates": 300, "dry_run": True, "rollouts_timeout_s": 120.0})
+    try:
+        assert spin_until(feeder.executor, lambda: feeder.said("planning flattening") or planner.poll() is not None,
+                          60.0)
+        time.sleep(3.0)  # the first request is being rolled out now
+        dynamics.process.send_signal(signal.SIGKILL)
+        killed = time.monotonic()
+        assert spin_until(feeder.executor, lambda: feeder.said("the dynamics service vanished"), 10.0), feeder.logs
+        noticed = time.monotonic() - killed
+        assert not feeder.decisions
+        restarted = time.monotonic()
+        dynamics = start_node("dynamics_node", {}, tmp_path)
+        assert spin_until(feeder.executor, lambda: feeder.decisions or planner.poll() is not None, 60.0)
+        answered = time.monotonic() - restarted
+    finally:
+        output = stop_process(planner)
+        dynamics.process.kill()
+    assert feeder.decisions and feeder.decisions[0].state == DecisionState.NOT_SENT, output
+    assert noticed < 5.0 and answered < 30.0, (noticed, answered)  # not the 120 s time-out
+    print(f"noticed the kill after {noticed:.1f} s, answered {answered:.1f} s after the restart")

@@ -1,90 +1,206 @@
-"""sim_node in its own process: reset, a depth frame, a valid and an invalid goal over DDS."""
+"""sim_node in its own process: reset, latched frames, and the PickPlace action over DDS (goal, feedback,
+result naming the first frame after it, a busy rejection, cancel, invalid goals), a resumed episode."""
 
 from __future__ import annotations
 
 import math
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT, spin_until, stop_process
+from conftest import spin_until, stop_process
 
 PARAMS = ["category:=Skirt", "seed:=3", "resolution:=0.03", "initial_state_mode:=flat", "move_steps:=20",
-          "settle_steps:=5", "image_width:=64", "image_height:=64", "idle_publish_hz:=2.0"]
+          "settle_steps:=5", "image_width:=64", "image_height:=64"]
+
+
+def start_sim(extra: list[str] = ()) -> subprocess.Popen:
+    from medor_bringup.processes import node_command
+
+    command = node_command("sim_node", {})
+    for param in PARAMS + list(extra):
+        command += ["-p", param]
+    return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
 @pytest.fixture
 def sim_process():
-    command = [sys.executable, "-m", "medor_sim_bridge.sim_node", "--ros-args",
-               "--params-file", str(REPO_ROOT / "config" / "sim.yaml")]
-    for param in PARAMS:
-        command += ["-p", param]
-    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    process = start_sim()
     yield process
     stop_process(process)
 
 
+class Harness:
+    """A test node with an action client and the sim's latched topics."""
 
-def test_sim_node_resets_publishes_and_executes_goals(sim_process, ros_context):
-    import rclpy
-    from medor_msgs.msg import ClothMesh as ClothMeshMsg
-    from medor_msgs.msg import ExecutionStatus as ExecutionStatusMsg
-    from medor_msgs.msg import PickPlace
-    from medor_msgs.srv import ResetEpisode
-    from rclpy.executors import SingleThreadedExecutor
-    from sensor_msgs.msg import CameraInfo, Image
+    def __init__(self, context):
+        import rclpy
+        from geometry_msgs.msg import TransformStamped
+        from medor_msgs.action import PickPlace
+        from medor_msgs.msg import ClothMesh as ClothMeshMsg
+        from medor_msgs.srv import ResetEpisode
+        from rclpy.action import ActionClient
+        from rclpy.executors import SingleThreadedExecutor
+        from sensor_msgs.msg import CameraInfo, Image
+
+        from medor_core import qos, topics
+
+        self.node = rclpy.create_node("test_sim_node", context=context)
+        self.executor = SingleThreadedExecutor(context=context)
+        self.executor.add_node(self.node)
+        self.images, self.infos, self.meshes, self.poses = [], [], [], []
+        self.node.create_subscription(Image, topics.DEPTH_IMAGE_TOPIC, self.images.append, qos.DEPTH_IMAGE_QOS)
+        self.node.create_subscription(CameraInfo, topics.CAMERA_INFO_TOPIC, self.infos.append, qos.LATCHED_STATE_QOS)
+        self.node.create_subscription(ClothMeshMsg, topics.CLOTH_STATE_TOPIC, self.meshes.append, qos.LATCHED_STATE_QOS)
+        self.node.create_subscription(TransformStamped, topics.CAMERA_POSE_TOPIC, self.poses.append,
+                                      qos.LATCHED_STATE_QOS)
+        self.client = ActionClient(self.node, PickPlace, topics.PICK_PLACE_ACTION)
+        self.reset_client = self.node.create_client(ResetEpisode, topics.RESET_SERVICE)
+
+    def wait(self, future, timeout: float = 120.0):
+        assert spin_until(self.executor, future.done, timeout), "no answer"
+        return future.result()
+
+    def send(self, action, feedback: list | None = None):
+        from medor_core import codecs
+
+        future = self.client.send_goal_async(codecs.pick_place_goal_to_msg(action),
+                                             feedback_callback=None if feedback is None else feedback.append)
+        return self.wait(future, 30.0)
+
+    def result(self, handle):
+        from medor_core import codecs
+
+        response = self.wait(handle.get_result_async())
+        return response.status, codecs.pick_place_result_from_msg(response.result)
+
+    def mesh(self):
+        from medor_core import codecs
+
+        return codecs.cloth_mesh_from_msg(self.meshes[-1])
+
+    def close(self):
+        self.client.destroy()
+        self.executor.shutdown()
+        self.node.destroy_node()
+
+
+@pytest.fixture
+def harness(ros_context):
+    harness = Harness(ros_context)
+    yield harness
+    harness.close()
+
+
+def edge_vertex(mesh) -> np.ndarray:
+    return mesh.positions[int(np.argmax(mesh.positions[:, 0]))].astype(np.float64)
+
+
+def test_sim_node_serves_the_pick_place_action_with_feedback_and_a_result_naming_its_frame(sim_process, harness):
+    from action_msgs.msg import GoalStatus
 
     from medor_core import codecs
-    from medor_core.types import EpisodeRequest, ExecutionState, PickPlaceAction
+    from medor_core.types import CameraPose, EpisodeRequest, PickPlaceAction, PickPlaceOutcome
 
-    node = rclpy.create_node("test_sim_node", context=ros_context)
-    executor = SingleThreadedExecutor(context=ros_context)
-    executor.add_node(node)
-    images, infos, meshes, statuses = [], [], [], []
-    node.create_subscription(Image, "/camera/depth/image_raw", images.append, 10)
-    node.create_subscription(CameraInfo, "/camera/depth/camera_info", infos.append, 10)
-    node.create_subscription(ClothMeshMsg, "/sim/cloth_state", meshes.append, 10)
-    node.create_subscription(ExecutionStatusMsg, "/gripper/status",
-                             lambda msg: statuses.append(codecs.execution_status_from_msg(msg)), 10)
-    goals = node.create_publisher(PickPlace, "/medor/pick_place_goal", 10)
+    assert harness.client.wait_for_server(timeout_sec=60.0), stop_process(sim_process)
+    assert spin_until(harness.executor, lambda: harness.meshes and harness.images and harness.poses, 30.0)
+    pose: CameraPose = codecs.camera_pose_from_msg(harness.poses[-1])
+    assert pose.child_frame_id == harness.infos[-1].header.frame_id and pose.world_from_camera[2, 3] == 0.65
+
+    assert harness.reset_client.wait_for_service(timeout_sec=30.0)
+    reset = codecs.episode_result_from_response(harness.wait(harness.reset_client.call_async(
+        codecs.episode_request_to_msg(EpisodeRequest(category="Skirt", seed=4, initial_state_mode="flat")))))
+    assert reset.success and reset.initial_mesh.category == "Skirt"
+    assert spin_until(harness.executor, lambda: harness.mesh().stamp_ns > 0 and harness.mesh().num_vertices
+                      == reset.initial_mesh.num_vertices, 30.0)
+
+    pick = edge_vertex(harness.mesh())
+    feedback = []
+    handle = harness.send(PickPlaceAction(pick=pick, place=pick + [-0.05, 0.0, 0.03]), feedback)
+    assert handle.accepted
+    busy = harness.send(PickPlaceAction(pick=pick, place=pick))  # one goal at a time
+    assert not busy.accepted
+    status, result = harness.result(handle)
+    assert status == GoalStatus.STATUS_SUCCEEDED and result.outcome == PickPlaceOutcome.SUCCEEDED, result
+    phases = [f.feedback.phase for f in feedback]
+    assert phases[0] == 0 and 1 in phases and phases[-1] == 2, phases  # grasping, moving, settling
+    assert [f.feedback.progress for f in feedback] == sorted(f.feedback.progress for f in feedback)
+    # the frame the result names was published before the result: it is here now (latched)
+    assert spin_until(harness.executor, lambda: harness.mesh().stamp_ns == result.first_frame_stamp_ns, 5.0)
+    assert codecs.stamp_from_msg(harness.images[-1].header.stamp) == result.first_frame_stamp_ns
+
+
+def test_a_canceled_goal_releases_the_cloth_and_reports_canceled(harness):
+    from action_msgs.msg import GoalStatus
+
+    from medor_core.types import PickPlaceAction, PickPlaceOutcome
+
+    process = start_sim(["move_steps:=400"])  # a long move, so that the cancel arrives during it
     try:
-        reset = node.create_client(ResetEpisode, "/sim/reset")
-        assert reset.wait_for_service(timeout_sec=60.0), sim_process.stdout.read() if sim_process.poll() else ""
-        future = reset.call_async(codecs.episode_request_to_msg(
-            EpisodeRequest(category="Skirt", seed=4, initial_state_mode="flat")))
-        assert spin_until(executor, future.done, 120.0)
-        result = codecs.episode_result_from_response(future.result())
-        assert result.success, result.message
-        assert result.initial_mesh.category == "Skirt" and result.initial_mesh.num_vertices > 20
-
-        images.clear()
-        assert spin_until(executor, lambda: images and infos and meshes, 30.0)
-        frame = codecs.depth_from_image_msg(images[-1], infos[-1])
-        assert frame.depth.shape == (64, 64) and np.nanmin(frame.depth) < 0.64  # the cloth is above the table
-        mesh = codecs.cloth_mesh_from_msg(meshes[-1])
-        assert mesh.source == "sim_ground_truth" and mesh.visibility.any()
-
-        pick = mesh.positions[int(np.argmax(mesh.positions[:, 0]))]
-        good = PickPlaceAction(pick=pick, place=pick + [-0.05, 0.0, 0.03], goal_id="good")
-        goals.publish(codecs.pick_place_to_msg(good))
-        assert spin_until(executor, lambda: any(s.goal_id == "good" and s.is_final for s in statuses), 120.0)
-        states = [s.state for s in statuses if s.goal_id == "good"]
-        assert states == [ExecutionState.ACCEPTED, ExecutionState.EXECUTING, ExecutionState.SUCCEEDED], statuses
-
-        outside = PickPlaceAction(pick=np.array([0.5, 0.0, 0.0]), place=np.zeros(3), goal_id="outside")
-        goals.publish(codecs.pick_place_to_msg(outside))
-        malformed = codecs.pick_place_to_msg(PickPlaceAction(pick=pick, place=pick, goal_id="nan"))
-        malformed.place.x = math.nan
-        goals.publish(malformed)
-        assert spin_until(executor, lambda: {"outside", "nan"} <= {s.goal_id for s in statuses if s.is_final}, 30.0), (
-            statuses, stop_process(sim_process))
-        final = {s.goal_id: s for s in statuses if s.is_final}
-        assert final["outside"].state == ExecutionState.REJECTED and "outside" in final["outside"].reason
-        assert final["nan"].state == ExecutionState.REJECTED and "malformed" in final["nan"].reason
-        assert sim_process.poll() is None, "sim_node died"
+        assert harness.client.wait_for_server(timeout_sec=60.0)
+        assert spin_until(harness.executor, lambda: harness.meshes, 30.0)
+        pick = edge_vertex(harness.mesh())
+        handle = harness.send(PickPlaceAction(pick=pick, place=pick + [-0.1, 0.0, 0.05]))
+        assert handle.accepted
+        time.sleep(0.5)
+        harness.wait(handle.cancel_goal_async(), 30.0)
+        status, result = harness.result(handle)
+        assert status == GoalStatus.STATUS_CANCELED and result.outcome == PickPlaceOutcome.CANCELED, result
+        assert "released" in result.reason and result.first_frame_stamp_ns > 0
     finally:
-        executor.shutdown()
-        node.destroy_node()
+        stop_process(process)
 
+
+def test_invalid_goals_are_aborted_with_the_reason(sim_process, harness):
+    from action_msgs.msg import GoalStatus
+
+    from medor_core import codecs
+    from medor_core.types import PickPlaceAction, PickPlaceOutcome
+
+    assert harness.client.wait_for_server(timeout_sec=60.0)
+    assert spin_until(harness.executor, lambda: harness.meshes, 30.0)
+    pick = edge_vertex(harness.mesh())
+    nan_goal = codecs.pick_place_goal_to_msg(PickPlaceAction(pick=pick, place=pick))
+    nan_goal.place.x = math.nan
+    cases = [
+        (codecs.pick_place_goal_to_msg(PickPlaceAction(pick=np.array([0.5, 0.0, 0.0]), place=np.zeros(3))),
+         PickPlaceOutcome.INVALID_GOAL, "outside"),
+        (codecs.pick_place_goal_to_msg(PickPlaceAction(pick=pick, place=pick, frame_id="map")),
+         PickPlaceOutcome.INVALID_GOAL, "'world' frame"),
+        (nan_goal, PickPlaceOutcome.INVALID_GOAL, "malformed goal"),
+        (codecs.pick_place_goal_to_msg(PickPlaceAction(pick=np.array([-0.2, 0.2, 0.0]), place=np.zeros(3))),
+         PickPlaceOutcome.NOTHING_TO_PICK, "nothing to pick"),
+    ]
+    for goal, outcome, words in cases:
+        handle = harness.wait(harness.client.send_goal_async(goal), 30.0)
+        assert handle.accepted
+        status, result = harness.result(handle)
+        assert status == GoalStatus.STATUS_ABORTED and result.outcome == outcome and words in result.reason, result
+    assert sim_process.poll() is None, "sim_node died"
+
+
+def test_a_restarted_sim_node_resumes_its_episode_from_the_state_file(harness, tmp_path):
+    from medor_core.types import PickPlaceAction
+
+    state_file = tmp_path / "sim_state.npz"
+    first = start_sim([f"state_file:={state_file}"])
+    try:
+        assert harness.client.wait_for_server(timeout_sec=60.0)
+        assert spin_until(harness.executor, lambda: harness.meshes, 30.0)
+        pick = edge_vertex(harness.mesh())
+        status, _ = harness.result(harness.send(PickPlaceAction(pick=pick, place=pick + [-0.06, 0.0, 0.03])))
+        after = harness.mesh().positions.copy()
+    finally:
+        first.kill()  # as a crash would
+        first.wait()
+    harness.meshes.clear()
+    second = start_sim([f"state_file:={state_file}", "seed:=9"])  # another first episode, were it not resumed
+    try:
+        assert spin_until(harness.executor, lambda: harness.meshes, 60.0), stop_process(second)
+        np.testing.assert_allclose(harness.mesh().positions, after, atol=1e-6)
+    finally:
+        output = stop_process(second)
+    assert "resumed Skirt seed 3" in output

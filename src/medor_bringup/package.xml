@@ -14,7 +14,11 @@
   <exec_depend>medor_planner</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
-  <exec_depend>python3-numpy</exec_depend>
+  <!-- medor-record / medor-replay import the graph's message types by name (bag.message_class) -->
+  <exec_depend>geometry_msgs</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>visualization_msgs</exec_depend>
+  <!-- rosbags has no rosdep key: pip install -r requirements-libs.in -->
 
   <test_depend>python3-pytest</test_depend>
 

@@ -11,7 +11,10 @@
   <exec_depend>medor_msgs</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
-  <!-- torch has no rosdep key: pip install -r requirements-libs.in -->
+  <exec_depend>python3-torch</exec_depend>
+  <exec_depend>python3-tqdm</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
+  <!-- python3-torch is Ubuntu's torch; the venv pins torch 2.13.0 from PyPI: requirements-libs.in -->
 
   <test_depend>python3-pytest</test_depend>
 

@@ -7,12 +7,7 @@
   <maintainer email="medor-dev@example.com">MEDOR developers</maintainer>
   <license>Apache-2.0</license>
 
-  <exec_depend>medor_core</exec_depend>
-  <exec_depend>medor_msgs</exec_depend>
-  <exec_depend>rclpy</exec_depend>
-  <exec_depend>sensor_msgs</exec_depend>
-  <exec_depend>visualization_msgs</exec_depend>
-  <exec_depend>python3-numpy</exec_depend>
+  <!-- a skeleton so far: its module imports nothing (tools/check_packaging.py checks it) -->
 
   <test_depend>python3-pytest</test_depend>
 

@@ -11,10 +11,13 @@
   <exec_depend>medor_msgs</exec_depend>
   <exec_depend>medor_dynamics</exec_depend>
   <exec_depend>rclpy</exec_depend>
-  <exec_depend>visualization_msgs</exec_depend>
+  <exec_depend>action_msgs</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
+  <exec_depend>visualization_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
-  <!-- torch has no rosdep key: pip install -r requirements-libs.in -->
+  <exec_depend>python3-torch</exec_depend>
+  <!-- python3-torch is Ubuntu's torch; the venv pins torch 2.13.0 from PyPI: requirements-libs.in -->
 
   <test_depend>python3-pytest</test_depend>
 

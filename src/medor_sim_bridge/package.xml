@@ -11,13 +11,13 @@
   <exec_depend>medor_msgs</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
-  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
-  <!-- open3d, pybullet and mujoco have no rosdep keys: pip install -r requirements-libs.in -->
+  <!-- open3d, pybullet and mujoco have no rosdep keys for Ubuntu noble: pip install -r requirements-libs.in -->
 
   <test_depend>python3-pytest</test_depend>
 

@@ -1,15 +1,16 @@
 """``medor-graph``: start, watch and stop the node graph (one process per node, no launch system).
 
-Starts sim_node (its first episode: a random crumpled ``--category`` garment of ``--seed``) and
-dynamics_node, takes the first frame as the initial state, then starts planner_node on the
-ground-truth /sim/cloth_state (oracle perception, until the perception node exists). It watches /gripper/status and /sim/cloth_state,
-prints the coverage and the flattening NI = (C_t - C_0) / (C_max - C_0) after each of ``--actions``
-pick-and-places. Coverage here is the table area the cloth hides from the camera (cloth pixels of
-the depth frame times their footprint), which does not depend on the mesh's resolution; C_max is
-that of the same garment's flattened pose, computed here as the simulator does.
-writes a PNG strip of the depth frames with each chosen action and ``summary.json``, then stops
-every process. A node
-that dies, or a step that times out, stops the graph with its output shown.
+Starts the recorder (``medor-record`` into ``<out>/bag``, unless ``--no-record``), sim_node (its
+first episode: a crumpled ``--category`` garment of ``--seed``; its episode saved to a state file
+so that a restarted sim_node goes on with it) and dynamics_node, takes the first frame as the
+initial state, then starts planner_node on the ground-truth /sim/cloth_state (oracle perception,
+until the perception node exists). It follows /medor/decision: after each finished decision it
+takes the frame the pick-and-place result named and prints the coverage and the flattening
+NI = (C_t - C_0) / (C_max - C_0). Coverage here is the table area the cloth hides from the camera
+(cloth pixels of the depth frame times their footprint), independent of the mesh's resolution;
+C_max is that of the same garment's flattened pose, computed here as the simulator does. Writes
+a PNG strip of the depth frames with each chosen action and ``summary.json``, then stops every
+process. A node that dies, or a step that times out, stops the graph with its output shown.
 
 Usage: ``medor-graph [--category Shirt] [--seed 2] [--actions 3] [--candidates 500] [--model xpbd]``
 """
@@ -19,49 +20,21 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
-import subprocess
+import shutil
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
+from medor_core.workspace import CAMERA_HEIGHT_M
+from medor_bringup.processes import NodeProcess, start_node, start_program, stop_nodes
 
-REPO_CONFIG = Path(__file__).resolve().parents[3] / "config"
-
-
-@dataclass
-class NodeProcess:
-    name: str
-    process: subprocess.Popen
-    log: Path
-
-    def tail(self, lines: int = 15) -> str:
-        return "\n".join(self.log.read_text(errors="replace").splitlines()[-lines:])
+#: Topics the demo records (with the graph's own QoS, medor_core.qos).
+RECORDED_TOPICS = ("/camera/depth/image_raw", "/camera/depth/camera_info", "/camera/depth/camera_pose",
+                   "/sim/cloth_state", "/medor/decision", "/medor/markers")
 
 
-def start(name: str, module: str, params_file: Path, overrides: dict, log_dir: Path) -> NodeProcess:
-    command = [sys.executable, "-m", module, "--ros-args", "--params-file", str(params_file)]
-    for key, value in overrides.items():
-        command += ["-p", f"{key}:={value}"]
-    log = log_dir / f"{name}.log"
-    process = subprocess.Popen(command, stdout=log.open("w"), stderr=subprocess.STDOUT, start_new_session=True)
-    return NodeProcess(name, process, log)
-
-
-def stop(nodes: list[NodeProcess]) -> None:
-    for node in nodes:
-        if node.process.poll() is None:
-            node.process.send_signal(signal.SIGINT)
-    for node in nodes:
-        try:
-            node.process.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            node.process.kill()
-
-
-def flat_coverage(category: str, seed: int, resolution: float, camera_height: float = 0.65) -> float:
+def flat_coverage(category: str, seed: int, resolution: float) -> float:
     """C_max: the covered area seen by the camera of the garment's flattened pose (episodes)."""
     from medor_core.camera import PinholeCamera
     from medor_core.metrics import depth_coverage
@@ -75,8 +48,18 @@ def flat_coverage(category: str, seed: int, resolution: float, camera_height: fl
     world.load(garment)
     flat = flattened_pose(world, garment, EpisodeParams())
     world.close()
-    camera = PinholeCamera.top_down(camera_height_m=camera_height)
-    return depth_coverage(render(camera, flat, garment.faces).depth, camera.intrinsics, camera_height)
+    camera = PinholeCamera.top_down()
+    return depth_coverage(render(camera, flat, garment.faces).depth, camera.intrinsics, CAMERA_HEIGHT_M)
+
+
+def parse_node_params(items: list[str], parser: argparse.ArgumentParser, flag: str) -> dict:
+    params = {}
+    for item in items:
+        name, separator, value = item.partition(":=")
+        if not separator or not name:
+            parser.error(f"{flag} {item!r}: expected NAME:=VALUE")
+        params[name] = value
+    return params
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -90,108 +73,115 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoint", default="")
     parser.add_argument("--dynamics-param", action="append", default=[], metavar="NAME:=VALUE",
                         help="another dynamics_node parameter, e.g. dtype:=bfloat16 or compile:=true (repeatable)")
+    parser.add_argument("--sim-param", action="append", default=[], metavar="NAME:=VALUE",
+                        help="another sim_node parameter, e.g. idle_publish_hz:=1.0 (repeatable)")
     parser.add_argument("--resolution", type=float, default=0.018, help="sim-mesh edge length, m")
     parser.add_argument("--move-steps", type=int, default=50)
     parser.add_argument("--settle-steps", type=int, default=30)
-    parser.add_argument("--config", type=Path, default=REPO_CONFIG, help="folder of sim/dynamics/planner.yaml")
     parser.add_argument("--out", type=Path, default=Path("runs") / "graph")
+    parser.add_argument("--no-record", action="store_true", help="do not record the graph's topics to <out>/bag")
     parser.add_argument("--timeout", type=float, default=600.0, help="seconds allowed for each action")
     args = parser.parse_args(argv)
-    dynamics_params = {}
-    for item in args.dynamics_param:
-        name, separator, value = item.partition(":=")
-        if not separator or not name:
-            parser.error(f"--dynamics-param {item!r}: expected NAME:=VALUE")
-        dynamics_params[name] = value
+    dynamics_params = parse_node_params(args.dynamics_param, parser, "--dynamics-param")
+    sim_params = parse_node_params(args.sim_param, parser, "--sim-param")
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     args.out.mkdir(parents=True, exist_ok=True)
     log_dir = Path(tempfile.mkdtemp(prefix="medor-graph-"))
 
     import rclpy
     from medor_msgs.msg import ClothMesh as ClothMeshMsg
-    from medor_msgs.msg import ExecutionStatus as ExecutionStatusMsg
-    from medor_msgs.msg import PickPlace
+    from medor_msgs.msg import PlannerDecision as PlannerDecisionMsg
     from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import CameraInfo, Image
 
     from medor_core import codecs
     from medor_core.depth_strip import write_depth_strip
     from medor_core.metrics import depth_coverage, normalized_improvement_flattening
-    from medor_planner.planner_node import GOAL_QOS
+    from medor_core.qos import DEPTH_IMAGE_QOS, EVENT_QOS, LATCHED_STATE_QOS
+    from medor_core.topics import CAMERA_INFO_TOPIC, CLOTH_STATE_TOPIC, DECISION_TOPIC, DEPTH_IMAGE_TOPIC
 
     def coverage(frame) -> float:
-        return depth_coverage(frame.depth, frame.intrinsics, 0.65)
+        return depth_coverage(frame.depth, frame.intrinsics, CAMERA_HEIGHT_M)
 
     print(f"medor-graph: C_max of {args.category} seed {args.seed} ...", flush=True)
     coverage_max = flat_coverage(args.category, args.seed, args.resolution)
-    nodes = [
-        start("sim_node", "medor_sim_bridge.sim_node", args.config / "sim.yaml",
-              {"category": args.category, "seed": args.seed, "initial_state_mode": args.initial_state_mode,
-               "resolution": args.resolution, "move_steps": args.move_steps, "settle_steps": args.settle_steps},
-              log_dir),
-        start("dynamics_node", "medor_dynamics.dynamics_node", args.config / "dynamics.yaml",
-              {"model": args.model, "checkpoint": args.checkpoint or '""', **dynamics_params}, log_dir),
+    nodes: list[NodeProcess] = []
+    bag = args.out / "bag"
+    if not args.no_record:
+        shutil.rmtree(bag, ignore_errors=True)  # this run's own output replaces the last run's
+        nodes.append(start_program("medor-record", [sys.executable, "-m", "medor_bringup.record", "--out", str(bag),
+                                                    "--topics", *RECORDED_TOPICS], log_dir))
+    nodes += [
+        start_node("sim_node", {"category": args.category, "seed": args.seed, "initial_state_mode": args.initial_state_mode,
+                                "resolution": args.resolution, "move_steps": args.move_steps,
+                                "settle_steps": args.settle_steps, "state_file": log_dir / "sim_state.npz",
+                                **sim_params}, log_dir),
+        start_node("dynamics_node", {"model": args.model, "checkpoint": args.checkpoint or '""', **dynamics_params},
+                   log_dir),
     ]
     rclpy.init(args=sys.argv[:1])  # NAME:=VALUE arguments are for the nodes, not ROS remaps here
     node = rclpy.create_node("medor_graph")
     executor = SingleThreadedExecutor()
     executor.add_node(node)
-    meshes, images, infos, statuses, goals = [], [], [], [], []
-    node.create_subscription(ClothMeshMsg, "/sim/cloth_state", meshes.append, 10)
-    node.create_subscription(Image, "/camera/depth/image_raw", images.append, 10)
-    node.create_subscription(CameraInfo, "/camera/depth/camera_info", infos.append, 10)
-    node.create_subscription(ExecutionStatusMsg, "/gripper/status",
-                             lambda msg: statuses.append(codecs.execution_status_from_msg(msg)), 10)
-    # transient local, as the planner publishes: a goal sent before this subscription matched the
-    # planner's publisher still arrives (it was lost now and then when a plan took only seconds)
-    node.create_subscription(PickPlace, "/medor/pick_place_goal", lambda msg: goals.append(codecs.pick_place_from_msg(msg)),
-                             GOAL_QOS)
+    meshes, images, infos, decisions = [], [], [], []
+    node.create_subscription(ClothMeshMsg, CLOTH_STATE_TOPIC, meshes.append, LATCHED_STATE_QOS)
+    node.create_subscription(Image, DEPTH_IMAGE_TOPIC, images.append, DEPTH_IMAGE_QOS)
+    node.create_subscription(CameraInfo, CAMERA_INFO_TOPIC, infos.append, LATCHED_STATE_QOS)
+    node.create_subscription(PlannerDecisionMsg, DECISION_TOPIC,
+                             lambda msg: decisions.append(codecs.planner_decision_from_msg(msg)), EVENT_QOS)
 
     def wait_for(condition, what: str) -> None:
         deadline = time.monotonic() + args.timeout
         while not condition():
             for n in nodes:
-                if n.process.poll() is not None:
+                if n.exited():
                     raise RuntimeError(f"{n.name} exited ({n.process.returncode}) while waiting for {what}:\n{n.tail()}")
             if time.monotonic() > deadline:
                 raise RuntimeError(f"timed out waiting for {what}")
             executor.spin_once(timeout_sec=0.1)
 
-    def observation_after(stamp_ns: int):
-        wait_for(lambda: meshes and images and infos and codecs.stamp_from_msg(meshes[-1].header.stamp) > stamp_ns
-                 and codecs.stamp_from_msg(images[-1].header.stamp) > stamp_ns, "a fresh frame")
+    def observation_at(stamp_ns: int):
+        """The newest frame stamped at or after ``stamp_ns``: mesh and depth image."""
+        wait_for(lambda: meshes and images and infos and codecs.stamp_from_msg(meshes[-1].header.stamp) >= stamp_ns
+                 and codecs.stamp_from_msg(images[-1].header.stamp) >= stamp_ns, "a fresh frame")
         return codecs.cloth_mesh_from_msg(meshes[-1]), codecs.depth_from_image_msg(images[-1], infos[-1])
 
+    def finished() -> list:
+        return [d for d in decisions if d.state.is_final]
+
     try:
-        mesh, frame = observation_after(-1)
+        mesh, frame = observation_at(0)
         # the planner starts only now, so that this first frame is the state before any action
-        nodes.append(start("planner_node", "medor_planner.planner_node", args.config / "planner.yaml",
-                           {"mesh_topic": "/sim/cloth_state", "num_candidates": args.candidates,
-                            "max_actions": args.actions}, log_dir))
+        nodes.append(start_node("planner_node", {"mesh_topic": CLOTH_STATE_TOPIC, "num_candidates": args.candidates,
+                                                 "max_actions": args.actions, "method": "oracle"}, log_dir))
         coverage_0 = coverage(frame)
-        coverages, states = [], []
+        coverages, states, timings = [], [], []
         frames, titles, actions = [frame], [f"start: C {coverage_0:.4f} m², C_max {coverage_max:.4f}"], []
         print(f"medor-graph: start: coverage {coverage_0:.4f} m^2, C_max {coverage_max:.4f} m^2", flush=True)
         for k in range(args.actions):
-            wait_for(lambda: len([s for s in statuses if s.is_final]) > k, f"the end of action {k + 1}")
-            final = [s for s in statuses if s.is_final][k]
-            mesh, frame = observation_after(final.stamp_ns)
+            wait_for(lambda: len(finished()) > k, f"the end of action {k + 1}")
+            decision = finished()[k]
+            mesh, frame = observation_at(decision.first_frame_stamp_ns or decision.stamp_ns + 1)
             value = coverage(frame)
             coverages.append(value)
-            states.append(final.state.name.lower())
+            states.append(decision.state.name.lower())
+            timings.append({"sampling_s": decision.sampling_s, "rollouts_s": decision.rollouts_s,
+                            "scoring_s": decision.scoring_s, "execution_s": decision.execution_s})
             ni = normalized_improvement_flattening(value, coverage_0, coverage_max)
-            actions.append(next(g for g in goals if g.goal_id == final.goal_id))
+            actions.append(decision.action)
             frames.append(frame)
             titles.append(f"after {k + 1}: C {value:.4f}, NI {ni:+.2f}")
-            print(f"medor-graph: action {k + 1} {final.state.name.lower()}: coverage {value:.4f} m^2, NI {ni:+.3f}",
-                  flush=True)
+            print(f"medor-graph: action {k + 1} {states[-1]}: coverage {value:.4f} m^2, NI {ni:+.3f} "
+                  f"(rollouts {decision.rollouts_s:.1f} s, execution {decision.execution_s:.1f} s)", flush=True)
         strip = args.out / "graph.png"
         write_depth_strip(strip, frames, actions, titles,
                           "medor-graph: depth frames (red: the planner's next pick-and-place)")
         summary = {"category": args.category, "seed": args.seed, "coverage_0": coverage_0, "coverage_max": coverage_max,
-                   "coverage": coverages, "states": states}
+                   "coverage": coverages, "states": states, "timings": timings,
+                   "bag": None if args.no_record else str(bag)}
         (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
-        print(f"medor-graph: wrote {strip}; node logs in {log_dir}")
+        print(f"medor-graph: wrote {strip}" + ("" if args.no_record else f" and the bag {bag}")
+              + f"; node logs in {log_dir}")
         return 0
     except RuntimeError as error:
         print(f"medor-graph: error: {error}", file=sys.stderr)
@@ -200,7 +190,8 @@ def main(argv: list[str] | None = None) -> int:
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
-        stop(nodes)
+        stop_nodes([n for n in nodes if n.name != "medor-record"])
+        stop_nodes([n for n in nodes if n.name == "medor-record"])  # last: it has seen everything
 
 
 if __name__ == "__main__":

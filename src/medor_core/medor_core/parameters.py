@@ -92,8 +92,9 @@ def declare_parameters(node, specs: list[ParameterSpec], args: list[str] | None 
         try:
             value = node.declare_parameter(spec.name, spec.default, spec.descriptor()).value
         except InvalidParameterTypeException as error:
-            raise ParameterError(f"parameter '{spec.name}' (from {where()}): expected a "
-                                 f"{type(spec.default).__name__} like the default {spec.default!r} ({error})") from None
+            kind = {bool: "a boolean", int: "an integer", float: "a number", str: "a string"}[type(spec.default)]
+            raise ParameterError(f"parameter '{spec.name}' (from {where()}): expected {kind} like the default "
+                                 f"{spec.default!r} ({error})") from None
         except InvalidParameterValueException as error:
             bounds = f"[{spec.low}, {spec.high}]" if spec.low is not None else "its descriptor"
             raise ParameterError(f"parameter '{spec.name}' (from {where()}): outside {bounds}: {error}") from None

@@ -1,0 +1,243 @@
+"""PlannerLoop without rclpy: events in, commands out, on a hand-driven clock."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from medor_core.camera import PinholeCamera
+from medor_core.types import DecisionState, PickPlaceOutcome, PickPlaceResult, RolloutResult
+from medor_planner import loop as L
+from medor_planner.planner import PlannerConfig
+from medor_planner.sampler import SamplerConfig
+from test_xpbd import flat_sheet
+
+CAMERA = PinholeCamera.top_down()
+K = 8
+
+
+class Clock:
+    def __init__(self):
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def make_loop(**overrides) -> tuple[L.PlannerLoop, Clock]:
+    config = L.LoopConfig(planner=PlannerConfig(sampler=SamplerConfig(num_candidates=K)), rollouts_timeout_s=10.0,
+                          goal_timeout_s=20.0, retry_delay_s=1.0)
+    clock = Clock()
+    loop = L.PlannerLoop(dataclasses.replace(config, **overrides), np.random.default_rng(0), clock,
+                         dynamics_available=True, executor_available=True)
+    return loop, clock
+
+
+def sheet(stamp: int):
+    return dataclasses.replace(flat_sheet(5, 0.1), stamp_ns=stamp)
+
+
+def of(commands, kind) -> list:
+    return [c for c in commands if isinstance(c, kind)]
+
+
+BEST = 3
+
+
+def answer(request: L.RequestRollouts) -> L.RolloutsDone:
+    """Rollouts where every candidate but BEST crumples the mesh into a point (the no-op keeps it as it is)."""
+    positions = request.request.mesh.positions.astype(np.float64)
+    finals = np.repeat(positions.mean(axis=0, keepdims=True)[None], request.request.num_actions, axis=0)
+    finals = np.broadcast_to(finals, (request.request.num_actions,) + positions.shape).copy()
+    finals[BEST] = finals[-1] = positions
+    return L.RolloutsDone(request.request_id, RolloutResult(finals.astype(np.float32)))
+
+
+def start(loop) -> L.RequestRollouts:
+    loop.handle(L.CameraUpdate(CAMERA))
+    [request] = of(loop.handle(L.MeshUpdate(sheet(10))), L.RequestRollouts)
+    return request
+
+
+def test_a_mesh_and_a_camera_start_a_decision_with_k_candidates_and_a_noop():
+    loop, _ = make_loop()
+    assert of(loop.handle(L.MeshUpdate(sheet(10))), L.RequestRollouts) == []  # no camera yet
+    [request] = of(loop.handle(L.CameraUpdate(CAMERA)), L.RequestRollouts)
+    assert request.request.num_actions == K + 1 and loop.phase == L.Phase.WAITING_FOR_ROLLOUTS
+
+
+def test_rollouts_lead_to_a_published_decision_and_a_goal_with_the_best_candidate():
+    loop, clock = make_loop()
+    request = start(loop)
+    clock.now += 2.0
+    commands = loop.handle(answer(request))
+    [decision] = [c.decision for c in of(commands, L.PublishDecision)]
+    [goal] = of(commands, L.SendGoal)
+    assert decision.state == DecisionState.DECIDED and decision.rollouts_s == pytest.approx(2.0)
+    assert decision.num_candidates == K + 1 and decision.stamp_ns == 10
+    np.testing.assert_array_equal(goal.action.pick, request.request.picks[BEST])  # ties go to the first
+    assert of(commands, L.PublishPlan) and loop.phase == L.Phase.WAITING_FOR_GOAL_RESPONSE
+
+
+def test_after_a_goal_the_loop_plans_on_the_frame_its_result_names_and_not_before():
+    loop, _ = make_loop()
+    request = start(loop)
+    [goal] = of(loop.handle(answer(request)), L.SendGoal)
+    loop.handle(L.GoalAccepted(goal.request_id, "abc"))
+    assert of(loop.handle(L.MeshUpdate(sheet(20))), L.RequestRollouts) == []  # executing: no planning
+    commands = loop.handle(L.GoalFinished(goal.request_id, DecisionState.SUCCEEDED,
+                                          PickPlaceResult(PickPlaceOutcome.SUCCEEDED, "", first_frame_stamp_ns=30)))
+    [finished] = [c.decision for c in of(commands, L.PublishDecision)]
+    assert finished.state == DecisionState.SUCCEEDED and finished.goal_id == "abc" and finished.first_frame_stamp_ns == 30
+    assert of(commands, L.RequestRollouts) == []  # the newest mesh (20) was taken before the action ended
+    [again] = of(loop.handle(L.MeshUpdate(sheet(30))), L.RequestRollouts)
+    assert again.request.mesh.stamp_ns == 30
+
+
+def test_a_frame_published_before_the_result_is_planned_on_at_once():
+    loop, _ = make_loop()
+    [goal] = of(loop.handle(answer(start(loop))), L.SendGoal)
+    loop.handle(L.GoalAccepted(goal.request_id))
+    loop.handle(L.MeshUpdate(sheet(30)))  # the executor publishes the frame, then returns the result
+    commands = loop.handle(L.GoalFinished(goal.request_id, DecisionState.SUCCEEDED,
+                                          PickPlaceResult(PickPlaceOutcome.SUCCEEDED, first_frame_stamp_ns=30)))
+    assert [c.request.mesh.stamp_ns for c in of(commands, L.RequestRollouts)] == [30]
+
+
+def test_max_actions_ends_the_loop():
+    loop, _ = make_loop(max_actions=1)
+    [goal] = of(loop.handle(answer(start(loop))), L.SendGoal)
+    loop.handle(L.GoalAccepted(goal.request_id))
+    loop.handle(L.GoalFinished(goal.request_id, DecisionState.ABORTED,
+                               PickPlaceResult(PickPlaceOutcome.NOTHING_TO_PICK, "nothing", 30)))
+    assert loop.phase == L.Phase.DONE
+    assert of(loop.handle(L.MeshUpdate(sheet(40))), L.RequestRollouts) == []
+
+
+def test_rollouts_that_time_out_are_given_up_and_planned_again_after_the_retry_delay():
+    loop, clock = make_loop()
+    request = start(loop)
+    clock.now += 11.0
+    commands = loop.handle(L.Tick())
+    assert any("did not answer within 10.0 s" in c.text for c in of(commands, L.Log))
+    assert of(commands, L.RequestRollouts) == [] and loop.phase == L.Phase.WAITING_FOR_MESH
+    assert loop.handle(answer(request)) == []  # the late answer is ignored
+    clock.now += 1.5
+    [again] = of(loop.handle(L.Tick()), L.RequestRollouts)
+    assert again.request_id != request.request_id and again.request.mesh.stamp_ns == 10
+
+
+@pytest.mark.parametrize("bad", ["zero actions", "zero vertices", "more rollouts", "nan", "error"])
+def test_malformed_rollout_answers_are_dropped_with_the_reason(bad):
+    loop, _ = make_loop()
+    request = start(loop)
+    n = request.request.mesh.num_vertices
+    finals = {"zero actions": np.zeros((0, n, 3)), "zero vertices": np.zeros((K + 1, 0, 3)),
+              "more rollouts": np.zeros((K + 5, n, 3)), "nan": np.full((K + 1, n, 3), np.nan)}
+    if bad == "error":
+        event = L.RolloutsDone(request.request_id, error="the model failed")
+    elif bad == "nan":
+        event = L.RolloutsDone(request.request_id, RolloutResult.__new__(RolloutResult))
+        object.__setattr__(event.result, "final_positions", finals[bad].astype(np.float32))
+    else:
+        event = L.RolloutsDone(request.request_id, RolloutResult(finals[bad].astype(np.float32)))
+    commands = loop.handle(event)
+    assert of(commands, L.SendGoal) == [] and any("rollouts failed" in c.text for c in of(commands, L.Log))
+    assert loop.phase == L.Phase.WAITING_FOR_MESH
+
+
+def test_a_vanished_dynamics_service_ends_the_wait_and_its_return_restarts_planning():
+    loop, clock = make_loop()
+    start(loop)
+    commands = loop.handle(L.PeersChanged(dynamics_available=False, executor_available=True))
+    assert loop.phase == L.Phase.WAITING_FOR_MESH and any("vanished" in c.text for c in of(commands, L.Log))
+    clock.now += 2.0
+    assert of(loop.handle(L.Tick()), L.RequestRollouts) == []  # still gone
+    [again] = of(loop.handle(L.PeersChanged(dynamics_available=True, executor_available=True)), L.RequestRollouts)
+    assert again.request.mesh.stamp_ns == 10
+
+
+def test_a_vanished_executor_loses_the_goal_and_the_loop_plans_again_when_it_is_back():
+    loop, clock = make_loop()
+    [goal] = of(loop.handle(answer(start(loop))), L.SendGoal)
+    loop.handle(L.GoalAccepted(goal.request_id))
+    commands = loop.handle(L.PeersChanged(dynamics_available=True, executor_available=False))
+    [lost] = [c.decision for c in of(commands, L.PublishDecision)]
+    assert lost.state == DecisionState.LOST and "vanished" in lost.reason
+    assert loop.handle(L.GoalFinished(goal.request_id, DecisionState.SUCCEEDED,
+                                      PickPlaceResult(PickPlaceOutcome.SUCCEEDED))) == []  # too late: ignored
+    clock.now += 2.0
+    assert of(loop.handle(L.Tick()), L.RequestRollouts) == []
+    assert of(loop.handle(L.PeersChanged(True, True)), L.RequestRollouts)
+
+
+def test_a_goal_that_hears_nothing_is_canceled_and_planned_again():
+    loop, clock = make_loop()
+    [goal] = of(loop.handle(answer(start(loop))), L.SendGoal)
+    loop.handle(L.GoalAccepted(goal.request_id))
+    clock.now += 15.0
+    loop.handle(L.GoalFeedback(goal.request_id))  # feedback keeps it alive
+    clock.now += 15.0
+    assert of(loop.handle(L.Tick()), L.CancelGoal) == []
+    clock.now += 6.0
+    commands = loop.handle(L.Tick())
+    assert of(commands, L.CancelGoal) and [c.decision.state for c in of(commands, L.PublishDecision)] == [
+        DecisionState.LOST]
+    clock.now += 1.5
+    assert of(loop.handle(L.Tick()), L.RequestRollouts)
+
+
+def test_a_rejected_goal_is_published_and_planned_again_after_the_delay():
+    loop, clock = make_loop()
+    [goal] = of(loop.handle(answer(start(loop))), L.SendGoal)
+    commands = loop.handle(L.GoalRejected(goal.request_id, "busy"))
+    assert [c.decision.state for c in of(commands, L.PublishDecision)] == [DecisionState.REJECTED]
+    assert of(commands, L.RequestRollouts) == []
+    clock.now += 1.5
+    assert of(loop.handle(L.Tick()), L.RequestRollouts)
+
+
+def test_dry_run_publishes_decisions_without_goals_and_waits_for_a_newer_mesh():
+    loop, _ = make_loop(dry_run=True)
+    commands = loop.handle(answer(start(loop)))
+    assert of(commands, L.SendGoal) == []
+    assert [c.decision.state for c in of(commands, L.PublishDecision)] == [DecisionState.NOT_SENT]
+    assert of(loop.handle(L.MeshUpdate(sheet(10))), L.RequestRollouts) == []
+    assert of(loop.handle(L.MeshUpdate(sheet(11))), L.RequestRollouts)
+
+
+def test_the_same_meshes_and_seed_give_the_same_decisions():
+    def run() -> list:
+        loop, _ = make_loop(dry_run=True)
+        loop.handle(L.CameraUpdate(CAMERA))
+        picks = []
+        for stamp in (10, 20, 30):
+            [request] = of(loop.handle(L.MeshUpdate(sheet(stamp))), L.RequestRollouts)
+            [decision] = of(loop.handle(answer(request)), L.PublishDecision)
+            picks.append(decision.decision.action.pick)
+        return picks
+
+    np.testing.assert_array_equal(run(), run())
+
+
+@pytest.mark.parametrize("mutate, reason", [
+    (lambda p: p[:0], "0 vertices"),
+    (lambda p: p + [0.0, 0.0, 0.7], "above"),
+    (lambda p: p * 1e30, "from the table origin"),
+    (lambda p: np.vstack([p[:-1], [[7.0, 0.0, 0.0]]]), "from the table origin"),
+    (lambda p: p - [0.0, 0.0, 0.2], "under the table"),
+])
+def test_meshes_the_planner_cannot_take_are_dropped_with_the_reason(mutate, reason):
+    loop, _ = make_loop()
+    loop.handle(L.CameraUpdate(CAMERA))
+    mesh = sheet(10)
+    positions = mutate(mesh.positions.astype(np.float64))
+    faces = mesh.faces if len(positions) else np.zeros((0, 3), np.int64)
+    bad = dataclasses.replace(mesh, positions=positions, faces=faces, visibility=None, canonical_coords=None,
+                              rest_positions=None)
+    commands = loop.handle(L.MeshUpdate(bad))
+    assert of(commands, L.RequestRollouts) == []
+    assert any(reason in c.text for c in of(commands, L.Log)), [c.text for c in of(commands, L.Log)]
+    assert loop.dropped_meshes == 1
