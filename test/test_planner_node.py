@@ -159,3 +159,73 @@ def test_the_planner_recovers_within_seconds_from_a_killed_and_restarted_dynamic
     assert feeder.decisions and feeder.decisions[0].state == DecisionState.NOT_SENT, output
     assert noticed < 5.0 and answered < 30.0, (noticed, answered)  # not the 120 s time-out
     print(f"noticed the kill after {noticed:.1f} s, answered {answered:.1f} s after the restart")
+
+
+def test_the_planner_gives_up_the_goal_of_a_killed_sim_node_and_goes_on_with_the_restarted_one(ros_context, tmp_path):
+    import rclpy
+    from medor_msgs.msg import PlannerDecision
+    from rclpy.executors import SingleThreadedExecutor
+
+    from medor_bringup.processes import start_node
+    from medor_core import codecs, qos, topics
+    from medor_core.types import DecisionState
+
+    node = rclpy.create_node("test_sim_restart", context=ros_context)
+    executor = SingleThreadedExecutor(context=ros_context)
+    executor.add_node(node)
+    decisions = []
+    node.create_subscription(PlannerDecision, topics.DECISION_TOPIC,
+                             lambda m: decisions.append(codecs.planner_decision_from_msg(m)), qos.EVENT_QOS)
+    sim = {"category": "Sheet", "seed": 1, "initial_state_mode": "folded", "resolution": 0.03,
+           "state_file": tmp_path / "sim_state.npz", "image_width": 64, "image_height": 64}
+    first = start_node("sim_node", {**sim, "move_steps": 1000}, tmp_path)  # a goal that lasts
+    planner = start_planner({"mesh_topic": topics.CLOTH_STATE_TOPIC, "in_process": True, "max_actions": 2})
+    second = None
+    try:
+        states = lambda: [d.state for d in decisions]  # noqa: E731
+        assert spin_until(executor, lambda: DecisionState.DECIDED in states(), 90.0), first.tail()
+        time.sleep(1.0)
+        first.process.send_signal(signal.SIGKILL)
+        killed = time.monotonic()
+        assert spin_until(executor, lambda: DecisionState.LOST in states(), 10.0), states()
+        noticed = time.monotonic() - killed
+        second = start_node("sim_node", {**sim, "move_steps": 20}, tmp_path)
+        assert spin_until(executor, lambda: DecisionState.SUCCEEDED in states() or planner.poll() is not None, 90.0)
+    finally:
+        output = stop_process(planner)
+        for sim_process in (first, second):
+            if sim_process is not None and sim_process.process.poll() is None:
+                sim_process.process.kill()
+        executor.shutdown()
+        node.destroy_node()
+    lost = next(d for d in decisions if d.state == DecisionState.LOST)
+    assert "the executor vanished" in lost.reason and noticed < 5.0, (lost.reason, noticed)
+    assert DecisionState.SUCCEEDED in states(), output
+    assert "resumed Sheet seed 1" in second.log.read_text()
+
+
+def test_parameters_that_cannot_change_at_run_time_are_refused_and_the_others_apply(feeder):
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.parameter import Parameter
+
+    process = start_planner({"dry_run": True})
+    try:
+        client = feeder.node.create_client(SetParameters, "/planner_node/set_parameters")
+        assert client.wait_for_service(timeout_sec=60.0), stop_process(process)
+
+        def set_parameter(name, value) -> tuple[bool, str]:
+            request = SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()])
+            future = client.call_async(request)
+            assert spin_until(feeder.executor, future.done, 30.0)
+            result = future.result().results[0]
+            return result.successful, result.reason
+
+        assert set_parameter("num_candidates", 50) == (True, "")
+        refused = {"task": set_parameter("task", "canonicalization"),  # read-only
+                   "range": set_parameter("num_candidates", 0),
+                   "type": set_parameter("goal_timeout_s", "soon")}
+        assert process.poll() is None
+    finally:
+        stop_process(process)
+    assert not any(ok for ok, _ in refused.values()), refused
+    assert "read-only" in refused["task"][1].lower() or "read only" in refused["task"][1].lower(), refused

@@ -16,10 +16,13 @@ import time
 
 import pytest
 import yaml
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 from conftest import spin_until, stop_process
 
 CHATTER_TOPIC = "/medor_test/chatter"
+#: A plain reliable, volatile profile (the graph's own profiles are all transient local).
+VOLATILE_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 LATE_TOPIC = "/medor_test/late"
 INFINITE = (9223372036, 854775807)  # rmw's infinite duration as rosbag2 writes it, (sec, nsec)
 
@@ -108,8 +111,8 @@ def subscribed(executor, publishers, timeout: float = 30.0) -> bool:
 
 
 def acked(*publishers) -> bool:
-    """Whether every subscriber acknowledged what ``publishers`` sent. Fast DDS acknowledges a lone
-    sample at once, a burst at its next heartbeat (3 s): call it after each publish."""
+    """Whether every subscriber acknowledged what ``publishers`` sent. Fast DDS acknowledges at once
+    to a transient-local writer, at its next heartbeat (3 s) to a volatile one."""
     from rclpy.duration import Duration
 
     return all(p.wait_for_all_acked(Duration(seconds=10)) for p in publishers)
@@ -121,13 +124,13 @@ def test_record_latched_mesh_and_chatter_until_sigterm(graph, tmp_path):
     from std_msgs.msg import String
 
     from medor_core.codecs import cloth_mesh_to_msg
-    from medor_core.qos import EVENT_QOS, LATCHED_STATE_QOS
+    from medor_core.qos import LATCHED_STATE_QOS
     from medor_core.topics import CLOTH_STATE_TOPIC
 
     node, executor = graph
     bag = tmp_path / "bag"
     mesh_pub = node.create_publisher(ClothMeshMsg, CLOTH_STATE_TOPIC, LATCHED_STATE_QOS)
-    chatter_pub = node.create_publisher(String, CHATTER_TOPIC, EVENT_QOS)
+    chatter_pub = node.create_publisher(String, CHATTER_TOPIC, VOLATILE_QOS)
     mesh_pub.publish(cloth_mesh_to_msg(tiny_mesh(0)))  # before the recorder starts: latched
     recorder = start_tool("record", "--out", bag, "--topics", CLOTH_STATE_TOPIC, CHATTER_TOPIC.lstrip("/"))
     try:
@@ -138,7 +141,7 @@ def test_record_latched_mesh_and_chatter_until_sigterm(graph, tmp_path):
             assert acked(mesh_pub)
         for i in range(4):
             chatter_pub.publish(String(data=f"hello {i}"))
-            assert acked(chatter_pub)
+        assert acked(chatter_pub)  # volatile: at the next heartbeat
         time.sleep(0.3)  # acknowledged is in the recorder's reader; let its callbacks run
         output = finish(recorder, signal.SIGTERM)
     finally:
@@ -166,21 +169,22 @@ def test_record_latched_mesh_and_chatter_until_sigterm(graph, tmp_path):
 def test_record_takes_up_a_late_topic_and_closes_the_bag_on_sigint(graph, tmp_path):
     from std_msgs.msg import String
 
-    from medor_core.qos import EVENT_QOS
+    from medor_core.qos import LATCHED_STATE_QOS
 
     node, executor = graph
     bag = tmp_path / "bag"
-    chatter_pub = node.create_publisher(String, CHATTER_TOPIC, EVENT_QOS)
+    chatter_pub = node.create_publisher(String, CHATTER_TOPIC, LATCHED_STATE_QOS)
     recorder = start_tool("record", "--out", bag, "--topics", CHATTER_TOPIC, LATE_TOPIC)
     try:
         assert subscribed(executor, [chatter_pub]), stop_process(recorder)
         chatter_pub.publish(String(data="early"))
         assert acked(chatter_pub)
-        late_pub = node.create_publisher(String, LATE_TOPIC, EVENT_QOS)  # appears while recording
+        late_pub = node.create_publisher(String, LATE_TOPIC, LATCHED_STATE_QOS)  # appears while recording
         assert subscribed(executor, [late_pub]), stop_process(recorder)
         chatter_pub.publish(String(data="second"))
+        assert acked(chatter_pub)  # at once: transient local, and depth 1 keeps only the newest
         late_pub.publish(String(data="late"))
-        assert acked(chatter_pub) and acked(late_pub)
+        assert acked(late_pub)
         time.sleep(0.3)
         output = finish(recorder, signal.SIGINT)
     finally:
@@ -205,7 +209,7 @@ def test_record_all_for_a_duration(graph, tmp_path):
     bag = tmp_path / "bag"
     chatter_pub = node.create_publisher(String, CHATTER_TOPIC, LATCHED_STATE_QOS)
     chatter_pub.publish(String(data="latched"))
-    recorder = start_tool("record", "--out", bag, "--all", "--duration", "2")
+    recorder = start_tool("record", "--out", bag, "--all", "--duration", "4")  # discovery can take 2 s
     try:
         assert subscribed(executor, [chatter_pub]), stop_process(recorder)
         output = recorder.communicate(timeout=30)[0]
@@ -367,14 +371,14 @@ def test_subscription_qos_follows_the_publishers():
     from rclpy.qos import DurabilityPolicy, ReliabilityPolicy
 
     from medor_bringup.bag import RECORD_DEPTH, subscription_qos
-    from medor_core.qos import EVENT_QOS, LATCHED_STATE_QOS, SENSOR_IMAGE_QOS
+    from medor_core.qos import LATCHED_STATE_QOS, SENSOR_IMAGE_QOS
 
     latched = subscription_qos([LATCHED_STATE_QOS, LATCHED_STATE_QOS])
     assert latched.reliability == ReliabilityPolicy.RELIABLE and latched.durability == DurabilityPolicy.TRANSIENT_LOCAL
     assert latched.depth >= RECORD_DEPTH
-    mixed = subscription_qos([LATCHED_STATE_QOS, EVENT_QOS])
+    mixed = subscription_qos([LATCHED_STATE_QOS, VOLATILE_QOS])
     assert mixed.reliability == ReliabilityPolicy.RELIABLE and mixed.durability == DurabilityPolicy.VOLATILE
-    sensor = subscription_qos([EVENT_QOS, SENSOR_IMAGE_QOS])
+    sensor = subscription_qos([VOLATILE_QOS, SENSOR_IMAGE_QOS])
     assert sensor.reliability == ReliabilityPolicy.BEST_EFFORT and sensor.durability == DurabilityPolicy.VOLATILE
 
 

@@ -191,7 +191,8 @@ def test_a_restarted_sim_node_resumes_its_episode_from_the_state_file(harness, t
         assert harness.client.wait_for_server(timeout_sec=60.0)
         assert spin_until(harness.executor, lambda: harness.meshes, 30.0)
         pick = edge_vertex(harness.mesh())
-        status, _ = harness.result(harness.send(PickPlaceAction(pick=pick, place=pick + [-0.06, 0.0, 0.03])))
+        _, result = harness.result(harness.send(PickPlaceAction(pick=pick, place=pick + [-0.06, 0.0, 0.03])))
+        assert spin_until(harness.executor, lambda: harness.mesh().stamp_ns == result.first_frame_stamp_ns, 10.0)
         after = harness.mesh().positions.copy()
     finally:
         first.kill()  # as a crash would

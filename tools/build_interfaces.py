@@ -89,6 +89,10 @@ def build(package_dir: Path, build_root: Path, prefix: Path) -> None:
         "-DBUILD_TESTING=OFF",
         "-DCMAKE_BUILD_TYPE=Release",
     ]
+    # an interface removed from the package must not linger in the venv from an earlier build
+    for installed in (prefix / "share" / package_dir.name,
+                      Path(sysconfig.get_paths()["purelib"]) / package_dir.name):
+        shutil.rmtree(installed, ignore_errors=True)
     for command in (configure, [ninja, "-C", str(build_dir), "install"]):
         print("+", " ".join(command), flush=True)
         result = subprocess.run(command, env=env)

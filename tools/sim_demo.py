@@ -1,11 +1,11 @@
 """Sim-in-the-loop demo: sim_node in its own process, driven over its real topics and service.
 
-Starts ``python -m medor_sim_bridge.sim_node`` with config/sim.yaml, resets an episode over
-/sim/reset, then sends ``--actions`` random pick-and-places (pick: a random visible vertex of the
-ground-truth /sim/cloth_state; place: the planner's random direction and distance, DESIGN.md
-section 9) on /medor/pick_place_goal, waits for each final /gripper/status, and writes a PNG strip
-of the depth frames received after each action, with the action drawn on the frame before it.
-Prints the coverage of the ground-truth mesh after each action.
+Starts sim_node with its installed config/sim.yaml, resets an episode over /sim/reset, then sends
+``--actions`` random pick-and-places (pick: a random visible vertex of the ground-truth
+/sim/cloth_state; place: the planner's random direction and distance, DESIGN.md section 9) as
+goals of the /medor/pick_place action, waits for each result, and writes a PNG strip of the depth
+frames each result names, with the action drawn on the frame before it. Prints the coverage of the
+ground-truth mesh after each action.
 
 Usage: ``python tools/sim_demo.py [--category Shirt] [--seed 1] [--actions 4] [--out runs/demo]``
 """
@@ -43,35 +43,33 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
     import rclpy
+    from medor_msgs.action import PickPlace
     from medor_msgs.msg import ClothMesh as ClothMeshMsg
-    from medor_msgs.msg import ExecutionStatus as ExecutionStatusMsg
-    from medor_msgs.msg import PickPlace
     from medor_msgs.srv import ResetEpisode
+    from rclpy.action import ActionClient
     from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import CameraInfo, Image
 
-    from medor_core import codecs
+    from medor_bringup.processes import node_command
+    from medor_core import codecs, qos, topics
     from medor_core.depth_strip import write_depth_strip
     from medor_core.metrics import coverage
     from medor_core.types import EpisodeRequest, PickPlaceAction
+    from medor_core.workspace import WORKSPACE_HALF_EXTENT_M
 
-    sim = subprocess.Popen([sys.executable, "-m", "medor_sim_bridge.sim_node", "--ros-args", "--params-file",
-                            str(REPO_ROOT / "config" / "sim.yaml"), "-p", f"category:={args.category}",
-                            "-p", "idle_publish_hz:=0.5"])
+    sim = subprocess.Popen(node_command("sim_node", {"category": args.category}))
     rclpy.init()
     node = rclpy.create_node("medor_sim_demo")
     executor = SingleThreadedExecutor()
     executor.add_node(node)
-    images, infos, meshes, statuses = [], [], [], []
-    node.create_subscription(Image, "/camera/depth/image_raw", images.append, 10)
-    node.create_subscription(CameraInfo, "/camera/depth/camera_info", infos.append, 10)
-    node.create_subscription(ClothMeshMsg, "/sim/cloth_state", meshes.append, 10)
-    node.create_subscription(ExecutionStatusMsg, "/gripper/status",
-                             lambda msg: statuses.append(codecs.execution_status_from_msg(msg)), 10)
-    goals = node.create_publisher(PickPlace, "/medor/pick_place_goal", 10)
+    images, infos, meshes = [], [], []
+    node.create_subscription(Image, topics.DEPTH_IMAGE_TOPIC, images.append, qos.DEPTH_IMAGE_QOS)
+    node.create_subscription(CameraInfo, topics.CAMERA_INFO_TOPIC, infos.append, qos.LATCHED_STATE_QOS)
+    node.create_subscription(ClothMeshMsg, topics.CLOTH_STATE_TOPIC, meshes.append, qos.LATCHED_STATE_QOS)
+    gripper = ActionClient(node, PickPlace, topics.PICK_PLACE_ACTION)
     rng = np.random.default_rng(args.seed)
     try:
-        reset = node.create_client(ResetEpisode, "/sim/reset")
+        reset = node.create_client(ResetEpisode, topics.RESET_SERVICE)
         if not reset.wait_for_service(timeout_sec=args.timeout):
             raise RuntimeError("sim_node did not offer /sim/reset")
         future = reset.call_async(codecs.episode_request_to_msg(
@@ -80,14 +78,16 @@ def main(argv: list[str] | None = None) -> int:
             raise RuntimeError(f"reset failed: {future.result().message if future.done() else 'timed out'}")
         print(f"demo: reset: {future.result().message}")
 
-        def fresh_observation():
-            for received in (images, infos, meshes):
-                received.clear()
-            if not spin_until(executor, lambda: images and infos and meshes, args.timeout):
+        def observation_at(stamp_ns: int):
+            """The latched frame of ``stamp_ns`` or later."""
+            fresh = lambda: (images and infos and meshes  # noqa: E731
+                             and codecs.stamp_from_msg(images[-1].header.stamp) >= stamp_ns
+                             and codecs.stamp_from_msg(meshes[-1].header.stamp) >= stamp_ns)
+            if not spin_until(executor, fresh, args.timeout):
                 raise RuntimeError("no frame from sim_node")
             return (codecs.depth_from_image_msg(images[-1], infos[-1]), codecs.cloth_mesh_from_msg(meshes[-1]))
 
-        frame, mesh = fresh_observation()
+        frame, mesh = observation_at(0)
         frames, actions = [frame], []
         titles = [f"initial: coverage {coverage(mesh.positions):.4f} m²"]
         print(f"demo: {titles[0]}")
@@ -96,26 +96,28 @@ def main(argv: list[str] | None = None) -> int:
             pick = mesh.positions[rng.choice(candidates)]
             direction = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(0.0, 0.5)])
             place = pick + direction / np.linalg.norm(direction) * rng.uniform(0.05, 0.2)
-            place[:2] = np.clip(place[:2], -0.25, 0.25)
-            action = PickPlaceAction(pick=pick, place=place, goal_id=f"demo-{k}", method="random")
-            statuses.clear()
-            goals.publish(codecs.pick_place_to_msg(action))
-            if not spin_until(executor, lambda: any(s.goal_id == action.goal_id and s.is_final for s in statuses),
-                              args.timeout):
-                raise RuntimeError(f"no final status for {action.goal_id}")
-            final = [s for s in statuses if s.goal_id == action.goal_id and s.is_final][-1]
-            frame, mesh = fresh_observation()
+            place[:2] = np.clip(place[:2], -WORKSPACE_HALF_EXTENT_M, WORKSPACE_HALF_EXTENT_M)
+            action = PickPlaceAction(pick=pick, place=place, method="random")
+            sent = gripper.send_goal_async(codecs.pick_place_goal_to_msg(action))
+            if not spin_until(executor, sent.done, args.timeout) or not sent.result().accepted:
+                raise RuntimeError(f"goal {k + 1} was not accepted")
+            done = sent.result().get_result_async()
+            if not spin_until(executor, done.done, args.timeout):
+                raise RuntimeError(f"no result for goal {k + 1}")
+            result = codecs.pick_place_result_from_msg(done.result().result)
+            frame, mesh = observation_at(result.first_frame_stamp_ns)
             actions.append(action)
             frames.append(frame)
-            titles.append(f"after {k + 1}: {final.state.name.lower()}, coverage {coverage(mesh.positions):.4f} m²")
-            print(f"demo: action {k + 1}: {final.state.name.lower()} {final.reason}; "
-                  f"coverage {coverage(mesh.positions):.4f} m²")
+            outcome = result.outcome.name.lower()
+            titles.append(f"after {k + 1}: {outcome}, coverage {coverage(mesh.positions):.4f} m²")
+            print(f"demo: action {k + 1}: {outcome} {result.reason}; coverage {coverage(mesh.positions):.4f} m²")
         args.out.mkdir(parents=True, exist_ok=True)
         strip = args.out / "sim_demo.png"
         write_depth_strip(strip, frames, actions, titles, "sim_node depth frames (red: the next pick-and-place)")
         print(f"demo: wrote {strip}")
         return 0
     finally:
+        gripper.destroy()
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()

@@ -29,9 +29,16 @@ from pathlib import Path
 from medor_core.workspace import CAMERA_HEIGHT_M
 from medor_bringup.processes import NodeProcess, start_node, start_program, stop_nodes
 
-#: Topics the demo records (with the graph's own QoS, medor_core.qos).
-RECORDED_TOPICS = ("/camera/depth/image_raw", "/camera/depth/camera_info", "/camera/depth/camera_pose",
-                   "/sim/cloth_state", "/medor/decision", "/medor/markers")
+#: Topics the graph records, with their types: the recorder subscribes to them before any node starts
+#: (with the graph's own QoS, medor_core.qos), so it misses nothing.
+RECORDED_TOPICS = {
+    "/camera/depth/image_raw": "sensor_msgs/msg/Image",
+    "/camera/depth/camera_info": "sensor_msgs/msg/CameraInfo",
+    "/camera/depth/camera_pose": "geometry_msgs/msg/TransformStamped",
+    "/sim/cloth_state": "medor_msgs/msg/ClothMesh",
+    "/medor/decision": "medor_msgs/msg/PlannerDecision",
+    "/medor/markers": "visualization_msgs/msg/MarkerArray",
+}
 
 
 def flat_coverage(category: str, seed: int, resolution: float) -> float:
@@ -107,10 +114,25 @@ def main(argv: list[str] | None = None) -> int:
     coverage_max = flat_coverage(args.category, args.seed, args.resolution)
     nodes: list[NodeProcess] = []
     bag = args.out / "bag"
+    rclpy.init(args=sys.argv[:1])  # NAME:=VALUE arguments are for the nodes, not ROS remaps here
+    node = rclpy.create_node("medor_graph")
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
     if not args.no_record:
         shutil.rmtree(bag, ignore_errors=True)  # this run's own output replaces the last run's
+        topics = [f"{topic}:{type_name}" for topic, type_name in RECORDED_TOPICS.items()]
         nodes.append(start_program("medor-record", [sys.executable, "-m", "medor_bringup.record", "--out", str(bag),
-                                                    "--topics", *RECORDED_TOPICS], log_dir))
+                                                    "--topics", *topics], log_dir))
+        recording = lambda: all(any(info.node_name == "medor_record"  # noqa: E731
+                                    for info in node.get_subscriptions_info_by_topic(topic))
+                                for topic in RECORDED_TOPICS)
+        deadline = time.monotonic() + 60.0
+        while not recording() and nodes[0].process.poll() is None and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.1)
+        if not recording():
+            stop_nodes(nodes)
+            print(f"medor-graph: error: medor-record did not start:\n{nodes[0].tail()}", file=sys.stderr)
+            return 1
     nodes += [
         start_node("sim_node", {"category": args.category, "seed": args.seed, "initial_state_mode": args.initial_state_mode,
                                 "resolution": args.resolution, "move_steps": args.move_steps,
@@ -119,10 +141,6 @@ def main(argv: list[str] | None = None) -> int:
         start_node("dynamics_node", {"model": args.model, "checkpoint": args.checkpoint or '""', **dynamics_params},
                    log_dir),
     ]
-    rclpy.init(args=sys.argv[:1])  # NAME:=VALUE arguments are for the nodes, not ROS remaps here
-    node = rclpy.create_node("medor_graph")
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
     meshes, images, infos, decisions = [], [], [], []
     node.create_subscription(ClothMeshMsg, CLOTH_STATE_TOPIC, meshes.append, LATCHED_STATE_QOS)
     node.create_subscription(Image, DEPTH_IMAGE_TOPIC, images.append, DEPTH_IMAGE_QOS)

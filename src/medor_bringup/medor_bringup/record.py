@@ -5,9 +5,12 @@ its receive time, through ``rosbags``. The graph is polled every 0.5 s: a topic 
 it has a publisher (its type from the graph, the subscription's QoS adapted to its publishers, see
 ``medor_bringup.bag.subscription_qos``), also when it appears after the recording started. Stops
 on SIGINT, SIGTERM or after ``--duration``, closes the bag (metadata.yaml written) and prints one
-summary line. Refuses (exit 2) to write into an existing ``--out``.
+summary line. Refuses (exit 2) to write into an existing ``--out``. A topic given as
+``TOPIC:TYPE`` (e.g. ``/medor/decision:medor_msgs/msg/PlannerDecision``) is subscribed at once,
+before it has a publisher, with the QoS the graph publishes it with (``bag.replay_qos``), so that a
+runner can start the recorder first and miss nothing its nodes publish later.
 
-Usage: ``medor-record --out DIR (--topics T1 T2 ... | --all) [--duration SECONDS]``
+Usage: ``medor-record --out DIR (--topics T1[:TYPE] T2 ... | --all) [--duration SECONDS]``
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from medor_bringup.bag import (
     describe_qos,
     medor_typestore,
     message_class,
+    replay_qos,
     subscription_qos,
 )
 
@@ -41,7 +45,7 @@ DRAIN_S = 0.2
 class Recorder:
     """Subscribes ``node`` to the topics to record as they show up; writes what arrives to ``writer``."""
 
-    def __init__(self, node, writer, typestore, requested: list[str] | None):
+    def __init__(self, node, writer, typestore, requested: list[str] | None, typed: dict[str, str] | None = None):
         self.node = node
         self.writer = writer
         self.typestore = typestore
@@ -49,6 +53,10 @@ class Recorder:
         self.counts: dict[str, int] = {}
         self.reported: set[str] = set()  # topics said to be unrecordable, said once
         self.subscriptions = []
+        for topic, type_name in (typed or {}).items():  # at once, with the graph's QoS for them
+            if type_name not in typestore.fielddefs:
+                raise LookupError(f"{topic}: type {type_name} is not in the typestore (ROS 2 Jazzy + medor_msgs)")
+            self.start_recording(topic, type_name, message_class(type_name), [replay_qos(topic)])
         self.poll_timer = node.create_timer(GRAPH_POLL_S, self.poll_graph)
 
     def poll_graph(self) -> None:
@@ -96,7 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, required=True, help="bag directory to create (must not exist)")
     which = parser.add_mutually_exclusive_group(required=True)
-    which.add_argument("--topics", nargs="+", metavar="TOPIC", help="the topics to record")
+    which.add_argument("--topics", nargs="+", metavar="TOPIC[:TYPE]",
+                       help="the topics to record; with :TYPE (pkg/msg/Name) subscribed at once with the graph's QoS")
     which.add_argument("--all", action="store_true",
                        help="every topic but hidden ones (actions, service events), also those appearing later")
     parser.add_argument("--duration", type=float, default=0.0,
@@ -108,7 +117,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{PROG}: error: {args.out} exists already; not overwriting it (choose a new --out)",
               file=sys.stderr, flush=True)
         return 2
-    requested = None if args.all else list(dict.fromkeys(absolute_topic(topic) for topic in args.topics))
+    typed = {absolute_topic(topic): type_name for topic, _, type_name in
+             (item.partition(":") for item in args.topics or ()) if type_name}
+    requested = None if args.all else list(dict.fromkeys(absolute_topic(item.partition(":")[0])
+                                                         for item in args.topics))
     stop = StopSignals()
 
     import rclpy
@@ -125,7 +137,11 @@ def main(argv: list[str] | None = None) -> int:
         node = rclpy.create_node("medor_record")
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        recorder = Recorder(node, writer, typestore, requested)
+        try:
+            recorder = Recorder(node, writer, typestore, requested, typed)
+        except LookupError as error:
+            print(f"{PROG}: error: {error}", file=sys.stderr, flush=True)
+            return 2
         recorder.poll_graph()
         deadline = time.monotonic() + args.duration if args.duration else math.inf
         while not stop.requested and time.monotonic() < deadline and rclpy.ok():

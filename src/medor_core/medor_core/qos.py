@@ -11,8 +11,10 @@
   best effort still matches this publisher. For a real camera driver that publishes sensor data
   (best effort, volatile), subscribe with ``SENSOR_IMAGE_QOS`` instead: a reliable or
   transient-local request does not match a best-effort or volatile offer.
-- ``EVENT_QOS`` (reliable, volatile, keep last 10): ``/medor/decision``, one message per planner
-  event; only nodes that listen while it happens need it.
+- ``EVENT_QOS`` (reliable, transient local, keep last 50): ``/medor/decision``, one message per
+  planner event. Transient local because discovery takes up to a second: a recorder or runner that
+  subscribed before the planner started is only matched to it a moment later, and would otherwise
+  miss a decision made in that moment (measured: a K = 100 decision comes 0.4 s after start-up).
 - ``GOAL_SERVICE_QOS`` (reliable, keep all): the PickPlace action's goal and cancel services, so
   that a burst of goals gets an answer each (accepted or rejected) instead of overflowing a
   depth-10 queue without a word.
@@ -40,7 +42,8 @@ LATCHED_STATE_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
 DEPTH_IMAGE_QOS = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
 SENSOR_IMAGE_QOS = qos_profile_sensor_data
-EVENT_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+EVENT_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
 GOAL_SERVICE_QOS = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
 
 #: Liveliness lease of a heartbeat, seconds: a dead peer is noticed this long after it died.
