@@ -7,7 +7,7 @@ import open3d as o3d
 import pytest
 
 from medor_core.camera import PinholeCamera
-from medor_sim_bridge.camera_render import render, visible_vertices
+from medor_core.raycast import render, visible_vertices
 from medor_sim_bridge.garments import make_garment
 
 

@@ -45,7 +45,7 @@ def flat_coverage(category: str, seed: int, resolution: float) -> float:
     """C_max: the covered area seen by the camera of the garment's flattened pose (episodes)."""
     from medor_core.camera import PinholeCamera
     from medor_core.metrics import depth_coverage
-    from medor_sim_bridge.camera_render import render
+    from medor_core.raycast import render
     from medor_sim_bridge.episodes import EpisodeParams, flattened_pose
     from medor_sim_bridge.garments import make_garment
     from medor_sim_bridge.world import WorldConfig, make_world

@@ -100,3 +100,42 @@ class PinholeCamera:
         pixels = np.argwhere(valid)
         points = self.pixel_rays()[valid] * depth[valid][:, None]
         return (self.camera_to_world(points) if frame == "world" else points), pixels
+
+
+class CameraPairing:
+    """The camera a node should use: the newest intrinsics (from CameraInfo) paired with the newest
+    pose of the CameraInfo's own optical frame (``medor_core.types.CameraPose``). Pure; the nodes
+    feed it what their subscriptions decode."""
+
+    def __init__(self):
+        self.intrinsics: CameraIntrinsics | None = None
+        self.frame_id = ""
+        self.pose = None
+
+    def update_intrinsics(self, intrinsics: CameraIntrinsics, frame_id: str) -> None:
+        self.intrinsics, self.frame_id = intrinsics, frame_id
+
+    def update_pose(self, pose) -> None:
+        """``pose``: a CameraPose; refused (InvalidDataError) when it is not a pose in the world frame."""
+        from medor_core.workspace import WORLD_FRAME
+
+        if pose.frame_id != WORLD_FRAME:
+            raise InvalidDataError(f"camera pose: in frame {pose.frame_id!r}, not {WORLD_FRAME!r}")
+        self.pose = pose
+
+    def camera(self) -> PinholeCamera | None:
+        """The paired camera, or None while the intrinsics, the pose, or a pose of the CameraInfo's
+        frame (see ``problem``) is missing."""
+        if self.problem() is not None:
+            return None
+        return PinholeCamera(self.intrinsics, self.pose.world_from_camera)
+
+    def problem(self) -> str | None:
+        if self.intrinsics is None:
+            return "no CameraInfo yet"
+        if self.pose is None:
+            return "no camera pose yet"
+        if self.pose.child_frame_id != self.frame_id:
+            return (f"the camera pose is of frame {self.pose.child_frame_id!r}, the CameraInfo of {self.frame_id!r}: "
+                    "waiting for a pose of the CameraInfo's frame")
+        return None

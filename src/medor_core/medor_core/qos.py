@@ -2,8 +2,9 @@
 
 - ``LATCHED_STATE_QOS`` (reliable, transient local, keep last 1): state that a late joiner needs
   and that is published when it changes, not at a rate: ``/camera/depth/camera_info``,
-  ``/camera/depth/camera_pose``, ``/sim/cloth_state``, ``/medor/mesh``, ``/medor/mesh_raw`` and the
-  planner's ``/medor/markers`` (RViz shows the last plan whenever it connects).
+  ``/camera/depth/camera_pose``, ``/sim/cloth_state``, ``/medor/mesh``, ``/medor/mesh_raw``,
+  perception's ``/medor/mesh_marker`` and the planner's ``/medor/markers`` (RViz shows the last
+  mesh and plan whenever it connects).
 - ``DEPTH_IMAGE_QOS`` (reliable, transient local, keep last 1): ``/camera/depth/image_raw``. The
   simulator publishes one frame per event (a reset, the end of a pick-and-place), not a stream,
   so a frame must not be lost (reliable), only the newest matters (depth 1) and a node that starts

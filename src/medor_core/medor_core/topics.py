@@ -8,6 +8,8 @@ CAMERA_POSE_TOPIC = "/camera/depth/camera_pose"
 CLOTH_STATE_TOPIC = "/sim/cloth_state"
 MESH_TOPIC = "/medor/mesh"
 MESH_RAW_TOPIC = "/medor/mesh_raw"
+#: visualization_msgs/Marker triangle list of the reconstructed (fine-tuned) full mesh, for RViz.
+MESH_MARKER_TOPIC = "/medor/mesh_marker"
 DECISION_TOPIC = "/medor/decision"
 MARKERS_TOPIC = "/medor/markers"
 PICK_PLACE_ACTION = "/medor/pick_place"

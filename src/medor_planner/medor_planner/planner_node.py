@@ -35,7 +35,7 @@ from sensor_msgs.msg import CameraInfo
 from visualization_msgs.msg import Marker, MarkerArray
 
 from medor_core import codecs
-from medor_core.camera import PinholeCamera
+from medor_core.camera import CameraPairing
 from medor_core.heartbeat import PeerWatch
 from medor_core.node_main import run_node
 from medor_core.parameters import ParameterSpec, declare_parameters, refuse_unappliable_changes
@@ -53,7 +53,6 @@ from medor_core.topics import (
 )
 from medor_core.types import (
     TASKS,
-    CameraPose,
     DecisionState,
     InvalidDataError,
     PickPlaceOutcome,
@@ -61,7 +60,6 @@ from medor_core.types import (
     RolloutResult,
 )
 from medor_core.worker import Worker
-from medor_core.workspace import WORLD_FRAME
 from medor_planner import loop as events
 from medor_planner.loop import LoopConfig, MeshLimits, PlannerLoop
 from medor_planner.planner import Plan, PlannerConfig
@@ -114,7 +112,7 @@ class PlannerNode(Node):
         self.loop = PlannerLoop(self.loop_config(values), np.random.default_rng(values["seed"]), time.monotonic,
                                 dynamics_available=self.predict_locally is not None)
         self.worker = Worker("planner_node worker")
-        self.intrinsics, self.info_frame, self.pose = None, "", None
+        self.cameras = CameraPairing()
         self.goal_handles: dict[int, object] = {}
         group = MutuallyExclusiveCallbackGroup()  # callbacks only decode and queue: one at a time is plenty
         self.create_subscription(ClothMeshMsg, values["mesh_topic"], self.on_mesh, LATCHED_STATE_QOS,
@@ -242,7 +240,7 @@ class PlannerNode(Node):
 
     def on_camera_info(self, msg: CameraInfo) -> None:
         try:
-            self.intrinsics, self.info_frame = codecs.intrinsics_from_camera_info(msg), msg.header.frame_id
+            self.cameras.update_intrinsics(codecs.intrinsics_from_camera_info(msg), msg.header.frame_id)
         except InvalidDataError as error:
             self.get_logger().warning(f"dropped a CameraInfo: {error}")
             return
@@ -250,26 +248,18 @@ class PlannerNode(Node):
 
     def on_camera_pose(self, msg: TransformStamped) -> None:
         try:
-            pose = codecs.camera_pose_from_msg(msg)
+            self.cameras.update_pose(codecs.camera_pose_from_msg(msg))
         except InvalidDataError as error:
             self.get_logger().warning(f"dropped a camera pose: {error}")
             return
-        if pose.frame_id != WORLD_FRAME:
-            self.get_logger().warning(f"dropped a camera pose in frame {pose.frame_id!r}, not {WORLD_FRAME!r}")
-            return
-        self.pose = pose
         self.update_camera()
 
     def update_camera(self) -> None:
-        pose: CameraPose | None = self.pose
-        if self.intrinsics is None or pose is None:
-            return
-        if pose.child_frame_id != self.info_frame:
-            self.get_logger().warning(f"the camera pose is of frame {pose.child_frame_id!r}, the CameraInfo of "
-                                      f"{self.info_frame!r}: waiting for a pose of the CameraInfo's frame",
-                                      throttle_duration_sec=10.0)
-            return
-        self.post(events.CameraUpdate(PinholeCamera(self.intrinsics, pose.world_from_camera)))
+        camera = self.cameras.camera()
+        if camera is not None:
+            self.post(events.CameraUpdate(camera))
+        elif self.cameras.intrinsics is not None and self.cameras.pose is not None:
+            self.get_logger().warning(self.cameras.problem(), throttle_duration_sec=10.0)
 
     def on_tick(self) -> None:
         dynamics = self.predict_locally is not None or (

@@ -42,7 +42,7 @@ from medor_core.dataset import (
     write_shard,
 )
 from medor_core.types import CATEGORIES
-from medor_sim_bridge.camera_render import render
+from medor_core.raycast import render
 from medor_sim_bridge.episodes import EpisodeParams, random_initial_state, random_pick
 from medor_sim_bridge.garments import DEFAULT_RESOLUTION_M, downsample, make_garment
 from medor_sim_bridge.world import (

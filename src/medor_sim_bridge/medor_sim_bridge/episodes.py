@@ -35,7 +35,7 @@ from scipy.spatial.transform import Rotation
 from medor_core.camera import PinholeCamera
 from medor_core.canonical import lying_pose, symmetry_yaws
 from medor_core.metrics import coverage
-from medor_sim_bridge.camera_render import render
+from medor_core.raycast import render
 from medor_sim_bridge.garments import DEFAULT_RESOLUTION_M, Garment, make_garment
 from medor_sim_bridge.world import ClothWorld, NothingToGrabError, PrimitiveParams
 

@@ -51,7 +51,7 @@ from medor_core.workspace import (
     WORKSPACE_HALF_EXTENT_M,
     WORLD_FRAME,
 )
-from medor_sim_bridge.camera_render import render, visible_vertices
+from medor_core.raycast import render, visible_vertices
 from medor_sim_bridge.episodes import (
     EpisodeParams,
     flattened_pose,

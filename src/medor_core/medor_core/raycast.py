@@ -1,4 +1,7 @@
-"""Depth, cloth mask and ground-truth canonical-coordinate images by ray-casting the cloth mesh.
+"""Depth, cloth mask and canonical-coordinate images, and per-vertex visibility, by ray-casting a mesh.
+
+Shared by the simulator (its camera) and perception (visibility of a reconstructed mesh, training
+frames re-rendered from recorded states).
 
 One ray per pixel centre of a :class:`medor_core.camera.PinholeCamera` (the model CameraInfo
 describes) is cast against the current triangle mesh with open3d's ``RaycastingScene``; the table
