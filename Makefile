@@ -17,7 +17,24 @@ DYNAMICS_RUN := runs/dynamics-cpu
 DYNAMICS_TRAJECTORIES ?= 60
 DYNAMICS_EPOCHS ?= 12
 
-.PHONY: setup demo sim-demo test lock clean dynamics-model
+# A CPU-sized perception model of one category (models in src/medor_perception/models, model cards
+# beside them): regenerates its data (training garments seed 0, evaluation garments seed 1, never
+# trained on) and trains from scratch; resumable. Usage: make perception-model CATEGORY=Shirt
+CATEGORY ?= Shirt
+CATEGORY_LOWER = $(shell echo $(CATEGORY) | tr A-Z a-z)
+PERCEPTION_TRAJECTORIES ?= 120
+PERCEPTION_EVAL_TRAJECTORIES ?= 8
+PERCEPTION_STAGE1_EPOCHS ?= 60
+PERCEPTION_STAGE2_EPOCHS ?= 45
+# Adam 1e-3, not the paper's 1e-4: within the hour of a 2-core CPU it reaches a lower validation error
+# (3-epoch probe on Shirt: coordinate error 0.322 at 1e-3, 0.338 at 1e-4, category mean 0.334)
+PERCEPTION_LEARNING_RATE ?= 1e-3
+PERCEPTION_DATA := data/perception/$(CATEGORY_LOWER)
+PERCEPTION_EVAL_DATA := data/perception-eval/$(CATEGORY_LOWER)
+PERCEPTION_RUN := runs/perception/$(CATEGORY_LOWER)
+PERCEPTION_MODELS := src/medor_perception/models
+
+.PHONY: setup demo sim-demo test lock clean dynamics-model perception-model
 setup: $(STAMPS)/packages
 
 $(STAMPS)/venv: tools/check_prereqs.sh
@@ -54,6 +71,12 @@ dynamics-model: setup
 	$(VENV)/bin/medor-collect --out $(DYNAMICS_DATA) --categories Trousers --trajectories $(DYNAMICS_TRAJECTORIES) --workers 2 --seed 0
 	$(VENV)/bin/medor-train-dynamics --data $(DYNAMICS_DATA) --out $(DYNAMICS_RUN) --model cpu --epochs $(DYNAMICS_EPOCHS) --learning-rate 3e-4 --noise-std 3e-3 --seed 0 --threads 2
 	mkdir -p models && cp $(DYNAMICS_RUN)/model.pt models/gnn_cpu.pt && cp $(DYNAMICS_RUN)/metrics.json models/gnn_cpu_metrics.json && cp $(DYNAMICS_RUN)/loss.png models/gnn_cpu_loss.png
+
+perception-model: setup
+	$(VENV)/bin/medor-collect --out $(PERCEPTION_DATA) --categories $(CATEGORY) --trajectories $(PERCEPTION_TRAJECTORIES) --workers 2 --seed 0
+	$(VENV)/bin/medor-collect --out $(PERCEPTION_EVAL_DATA) --categories $(CATEGORY) --trajectories $(PERCEPTION_EVAL_TRAJECTORIES) --workers 2 --seed 1
+	$(VENV)/bin/medor-train-perception --data $(PERCEPTION_DATA) --out $(PERCEPTION_RUN) --model cpu --stage1-epochs $(PERCEPTION_STAGE1_EPOCHS) --stage2-epochs $(PERCEPTION_STAGE2_EPOCHS) --learning-rate $(PERCEPTION_LEARNING_RATE) --seed 0 --workers 1 --threads 1
+	mkdir -p $(PERCEPTION_MODELS) && cp $(PERCEPTION_RUN)/model.pt $(PERCEPTION_MODELS)/perception_cpu_$(CATEGORY_LOWER).pt && cp $(PERCEPTION_RUN)/metrics.json $(PERCEPTION_MODELS)/perception_cpu_$(CATEGORY_LOWER)_metrics.json && cp $(PERCEPTION_RUN)/loss.png $(PERCEPTION_MODELS)/perception_cpu_$(CATEGORY_LOWER)_loss.png
 
 lock:
 	$(PYTHON) tools/lock_requirements.py

@@ -77,6 +77,13 @@ def test_faces_are_consistently_oriented(garment):
     assert len(directed) == len(set(directed)), "an edge is used twice in the same direction"
 
 
+def test_faces_are_counter_clockwise_seen_from_outside(garment):
+    """Positive signed volume: the winding number (perception's shape target) is +1 inside."""
+    corners = garment.rest_positions.astype(np.float64)[garment.faces]
+    signed_volume = np.einsum("ij,ij->i", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])).sum() / 6
+    assert signed_volume > 0
+
+
 def test_no_degenerate_faces(garment):
     p = garment.rest_positions.astype(np.float64)
     f = garment.faces

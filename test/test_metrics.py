@@ -121,3 +121,54 @@ def test_canonicalization_ni_by_hand():
     assert normalized_improvement_canonicalization(0.08, 0.08) == pytest.approx(0.0)
     with pytest.raises(InvalidDataError):
         normalized_improvement_canonicalization(0.01, 0.0)
+
+
+def sheet_mesh(side: float, n: int) -> tuple[np.ndarray, np.ndarray]:
+    coords = np.linspace(-side / 2, side / 2, n)
+    x, y = np.meshgrid(coords, coords)
+    positions = np.column_stack([x.ravel(), y.ravel(), np.zeros(n * n)])
+    index = np.arange(n * n).reshape(n, n)
+    a, b, c, d = index[:-1, :-1].ravel(), index[:-1, 1:].ravel(), index[1:, :-1].ravel(), index[1:, 1:].ravel()
+    return positions, np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+
+
+def test_projected_area_of_a_square_sheet_is_its_area_at_any_resolution():
+    from medor_core.metrics import projected_area
+
+    for n in (3, 11, 41):
+        positions, faces = sheet_mesh(0.2, n)
+        assert projected_area(positions, faces) == pytest.approx(0.04, rel=0.01)
+
+
+def test_projected_area_counts_overlapping_layers_once_and_ignores_height():
+    from medor_core.metrics import projected_area
+
+    positions, faces = sheet_mesh(0.2, 11)
+    folded = positions.copy()
+    right = folded[:, 0] > 0
+    folded[right, 0] *= -1
+    folded[right, 2] = 0.01
+    assert projected_area(folded, faces) == pytest.approx(0.02, rel=0.01)
+    lifted = positions + [0.0, 0.0, 0.3]
+    assert projected_area(lifted, faces) == pytest.approx(0.04, rel=0.01)
+
+
+def test_projected_area_of_a_triangle_and_a_polygon_disc_match_their_analytic_areas():
+    from medor_core.metrics import projected_area
+
+    triangle = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.03, 0.07, 0.0]])
+    assert projected_area(triangle, [[0, 1, 2]]) == pytest.approx(0.5 * 0.1 * 0.07, rel=0.02)
+    assert projected_area(triangle, [[0, 2, 1]]) == pytest.approx(0.5 * 0.1 * 0.07, rel=0.02)  # either winding
+    angles = np.linspace(0, 2 * np.pi, 64, endpoint=False)
+    disc = np.vstack([[0, 0, 0], np.column_stack([0.05 * np.cos(angles), 0.05 * np.sin(angles), np.zeros(64)])])
+    fan = np.column_stack([np.zeros(64, int), 1 + np.arange(64), 1 + (np.arange(64) + 1) % 64])
+    assert projected_area(disc, fan) == pytest.approx(0.5 * 64 * 0.05**2 * np.sin(2 * np.pi / 64), rel=0.01)
+
+
+def test_projected_area_counts_only_the_workspace_when_asked():
+    from medor_core.metrics import projected_area
+
+    positions, faces = sheet_mesh(0.2, 11)
+    shifted = positions + [0.2, 0.0, 0.0]  # x from 0.1 to 0.3
+    assert projected_area(shifted, faces, half_extent=0.25) == pytest.approx(0.15 * 0.2, rel=0.01)
+    assert projected_area(shifted + [1.0, 0, 0], faces, half_extent=0.25) == 0.0

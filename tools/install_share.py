@@ -7,7 +7,8 @@ index would not know the packages and ``share/<package>/config`` would not exist
 
 - ``ament_index/resource_index/packages/<package>`` -> ``src/<package>/resource/<package>``
 - ``<package>/package.xml`` -> ``src/<package>/package.xml``
-- ``<package>/config`` -> ``src/<package>/config`` (when the package has one)
+- ``<package>/config`` -> ``src/<package>/config`` and ``<package>/models`` -> ``src/<package>/models``
+  (when the package has them)
 
 Symbolic links, so an edited config file takes effect without reinstalling. Idempotent.
 Usage: ``.venv/bin/python tools/install_share.py [src]``
@@ -40,8 +41,9 @@ def install(src: Path, prefix: Path) -> list[str]:
         share = prefix / "share"
         link(package_dir / "resource" / name, share / "ament_index" / "resource_index" / "packages" / name)
         link(package_dir / "package.xml", share / name / "package.xml")
-        if (package_dir / "config").is_dir():
-            link(package_dir / "config", share / name / "config")
+        for data in ("config", "models"):
+            if (package_dir / data).is_dir():
+                link(package_dir / data, share / name / data)
         installed.append(name)
     return installed
 

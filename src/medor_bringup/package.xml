@@ -10,6 +10,7 @@
   <exec_depend>medor_core</exec_depend>
   <exec_depend>medor_msgs</exec_depend>
   <exec_depend>medor_sim_bridge</exec_depend>
+  <exec_depend>medor_perception</exec_depend>
   <exec_depend>medor_dynamics</exec_depend>
   <exec_depend>medor_planner</exec_depend>
   <exec_depend>rclpy</exec_depend>

@@ -7,7 +7,21 @@
   <maintainer email="medor-dev@example.com">MEDOR developers</maintainer>
   <license>Apache-2.0</license>
 
-  <!-- a skeleton so far: its module imports nothing (tools/check_packaging.py checks it) -->
+  <exec_depend>medor_core</exec_depend>
+  <exec_depend>medor_msgs</exec_depend>
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>geometry_msgs</exec_depend>
+  <exec_depend>visualization_msgs</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
+  <exec_depend>python3-opencv</exec_depend>
+  <exec_depend>python3-skimage</exec_depend>
+  <exec_depend>python3-torch</exec_depend>
+  <exec_depend>python3-tqdm</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-yaml</exec_depend>
+  <!-- open3d and libigl have no rosdep key that installs on noble: pip install -r requirements-libs.in -->
 
   <test_depend>python3-pytest</test_depend>
 

@@ -11,6 +11,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),
+        ("share/" + PACKAGE + "/config", ["config/perception.yaml"]),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
@@ -18,5 +19,8 @@ setup(
     maintainer_email="medor-dev@example.com",
     description="Garment mesh reconstruction from one depth image (GarmentNets-style) with test-time fine-tuning, perception_node.",
     license="Apache-2.0",
-    entry_points={"console_scripts": []},
+    entry_points={"console_scripts": [
+        "perception_node = medor_perception.perception_node:main",
+        "medor-train-perception = medor_perception.train:main",
+    ]},
 )

@@ -2,15 +2,17 @@
 
 Starts the recorder (``medor-record`` into ``<out>/bag``, unless ``--no-record``), sim_node (its
 first episode: a crumpled ``--category`` garment of ``--seed``; its episode saved to a state file
-so that a restarted sim_node goes on with it) and dynamics_node, takes the first frame as the
-initial state, then starts planner_node on the ground-truth /sim/cloth_state (oracle perception,
-until the perception node exists). It follows /medor/decision: after each finished decision it
+so that a restarted sim_node goes on with it), dynamics_node and, when a perception model of the
+category is installed (perception.yaml's ``checkpoints.<category>``) and ``--oracle`` is not
+given, perception_node; takes the first frame as the initial state, then starts planner_node on
+/medor/mesh (MEDOR: the reconstruction from the depth frames) or on the ground-truth
+/sim/cloth_state (oracle perception). It follows /medor/decision: after each finished decision it
 takes the frame the pick-and-place result named and prints the coverage and the flattening
 NI = (C_t - C_0) / (C_max - C_0). Coverage here is the table area the cloth hides from the camera
 (cloth pixels of the depth frame times their footprint), independent of the mesh's resolution;
 C_max is that of the same garment's flattened pose, computed here as the simulator does. Writes
-a PNG strip of the depth frames with each chosen action and ``summary.json``, then stops every
-process. A node that dies, or a step that times out, stops the graph with its output shown.
+a PNG strip of the depth frames with each chosen action (and, with perception, the reconstructed
+planning mesh of each frame below it) and ``summary.json``, then stops every process. A node that dies, or a step that times out, stops the graph with its output shown.
 
 Usage: ``medor-graph [--category Shirt] [--seed 2] [--actions 3] [--candidates 500] [--model xpbd]``
 """
@@ -36,6 +38,8 @@ RECORDED_TOPICS = {
     "/camera/depth/camera_info": "sensor_msgs/msg/CameraInfo",
     "/camera/depth/camera_pose": "geometry_msgs/msg/TransformStamped",
     "/sim/cloth_state": "medor_msgs/msg/ClothMesh",
+    "/medor/mesh": "medor_msgs/msg/ClothMesh",
+    "/medor/mesh_raw": "medor_msgs/msg/ClothMesh",
     "/medor/decision": "medor_msgs/msg/PlannerDecision",
     "/medor/markers": "visualization_msgs/msg/MarkerArray",
 }
@@ -82,6 +86,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="another dynamics_node parameter, e.g. dtype:=bfloat16 or compile:=true (repeatable)")
     parser.add_argument("--sim-param", action="append", default=[], metavar="NAME:=VALUE",
                         help="another sim_node parameter, e.g. idle_publish_hz:=1.0 (repeatable)")
+    parser.add_argument("--perception-param", action="append", default=[], metavar="NAME:=VALUE",
+                        help="another perception_node parameter, e.g. finetune_iterations:=0 (repeatable)")
+    parser.add_argument("--oracle", action="store_true",
+                        help="plan on the simulator's ground-truth mesh, even where a perception model exists")
     parser.add_argument("--resolution", type=float, default=0.018, help="sim-mesh edge length, m")
     parser.add_argument("--move-steps", type=int, default=50)
     parser.add_argument("--settle-steps", type=int, default=30)
@@ -91,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     dynamics_params = parse_node_params(args.dynamics_param, parser, "--dynamics-param")
     sim_params = parse_node_params(args.sim_param, parser, "--sim-param")
+    perception_params = parse_node_params(args.perception_param, parser, "--perception-param")
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     args.out.mkdir(parents=True, exist_ok=True)
     log_dir = Path(tempfile.mkdtemp(prefix="medor-graph-"))
@@ -105,11 +114,18 @@ def main(argv: list[str] | None = None) -> int:
     from medor_core.depth_strip import write_depth_strip
     from medor_core.metrics import depth_coverage, normalized_improvement_flattening
     from medor_core.qos import DEPTH_IMAGE_QOS, EVENT_QOS, LATCHED_STATE_QOS
-    from medor_core.topics import CAMERA_INFO_TOPIC, CLOTH_STATE_TOPIC, DECISION_TOPIC, DEPTH_IMAGE_TOPIC
+    from medor_core.topics import CAMERA_INFO_TOPIC, CLOTH_STATE_TOPIC, DECISION_TOPIC, DEPTH_IMAGE_TOPIC, MESH_TOPIC
+    from medor_core.types import CATEGORIES
+    from medor_perception.perception_node import configured_checkpoint
 
     def coverage(frame) -> float:
         return depth_coverage(frame.depth, frame.intrinsics, CAMERA_HEIGHT_M)
 
+    model = None if args.oracle or args.category not in CATEGORIES else configured_checkpoint(args.category)
+    perception = model is not None
+    print(f"medor-graph: {'perception ' + str(model) if perception else 'oracle perception (the ground-truth mesh)'}"
+          + ("" if perception or args.oracle else f": no perception model of {args.category} is installed"),
+          flush=True)
     print(f"medor-graph: C_max of {args.category} seed {args.seed} ...", flush=True)
     coverage_max = flat_coverage(args.category, args.seed, args.resolution)
     nodes: list[NodeProcess] = []
@@ -141,7 +157,12 @@ def main(argv: list[str] | None = None) -> int:
         start_node("dynamics_node", {"model": args.model, "checkpoint": args.checkpoint or '""', **dynamics_params},
                    log_dir),
     ]
-    meshes, images, infos, decisions = [], [], [], []
+    if perception:
+        nodes.append(start_node("perception_node", {"category": args.category, **perception_params}, log_dir))
+    meshes, images, infos, decisions, reconstructions = [], [], [], [], {}
+    node.create_subscription(ClothMeshMsg, MESH_TOPIC,
+                             lambda msg: reconstructions.__setitem__(codecs.stamp_from_msg(msg.header.stamp), msg),
+                             LATCHED_STATE_QOS)
     node.create_subscription(ClothMeshMsg, CLOTH_STATE_TOPIC, meshes.append, LATCHED_STATE_QOS)
     node.create_subscription(Image, DEPTH_IMAGE_TOPIC, images.append, DEPTH_IMAGE_QOS)
     node.create_subscription(CameraInfo, CAMERA_INFO_TOPIC, infos.append, LATCHED_STATE_QOS)
@@ -167,14 +188,23 @@ def main(argv: list[str] | None = None) -> int:
     def finished() -> list:
         return [d for d in decisions if d.state.is_final]
 
+    def reconstruction_of(frame):
+        """The perception mesh of ``frame`` (its stamp), or None when the graph runs without perception."""
+        if not perception:
+            return None
+        wait_for(lambda: frame.stamp_ns in reconstructions, "the reconstruction of a frame")
+        return codecs.cloth_mesh_from_msg(reconstructions[frame.stamp_ns])
+
     try:
         mesh, frame = observation_at(0)
         # the planner starts only now, so that this first frame is the state before any action
-        nodes.append(start_node("planner_node", {"mesh_topic": CLOTH_STATE_TOPIC, "num_candidates": args.candidates,
-                                                 "max_actions": args.actions, "method": "oracle"}, log_dir))
+        nodes.append(start_node("planner_node", {"mesh_topic": MESH_TOPIC if perception else CLOTH_STATE_TOPIC,
+                                                 "num_candidates": args.candidates, "max_actions": args.actions,
+                                                 "method": "medor" if perception else "oracle"}, log_dir))
         coverage_0 = coverage(frame)
         coverages, states, timings = [], [], []
         frames, titles, actions = [frame], [f"start: C {coverage_0:.4f} m², C_max {coverage_max:.4f}"], []
+        seen = []  # the reconstruction of each frame the planner planned on
         print(f"medor-graph: start: coverage {coverage_0:.4f} m^2, C_max {coverage_max:.4f} m^2", flush=True)
         for k in range(args.actions):
             wait_for(lambda: len(finished()) > k, f"the end of action {k + 1}")
@@ -189,12 +219,18 @@ def main(argv: list[str] | None = None) -> int:
             actions.append(decision.action)
             frames.append(frame)
             titles.append(f"after {k + 1}: C {value:.4f}, NI {ni:+.2f}")
+            seen.append(reconstruction_of(frames[-2]))
             print(f"medor-graph: action {k + 1} {states[-1]}: coverage {value:.4f} m^2, NI {ni:+.3f} "
                   f"(rollouts {decision.rollouts_s:.1f} s, execution {decision.execution_s:.1f} s)", flush=True)
         strip = args.out / "graph.png"
+        if perception:
+            seen.append(reconstruction_of(frames[-1]))
         write_depth_strip(strip, frames, actions, titles,
-                          "medor-graph: depth frames (red: the planner's next pick-and-place)")
-        summary = {"category": args.category, "seed": args.seed, "coverage_0": coverage_0, "coverage_max": coverage_max,
+                          "medor-graph: depth frames (red: the planner's next pick-and-place)"
+                          + ("; below: the reconstructed planning mesh (red: occluded vertices)" if perception else ""),
+                          meshes=seen if perception else None)
+        summary = {"category": args.category, "seed": args.seed, "perception": str(model) if perception else "oracle",
+                   "coverage_0": coverage_0, "coverage_max": coverage_max,
                    "coverage": coverages, "states": states, "timings": timings,
                    "bag": None if args.no_record else str(bag)}
         (args.out / "summary.json").write_text(json.dumps(summary, indent=1))

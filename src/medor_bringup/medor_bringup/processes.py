@@ -21,6 +21,7 @@ NODES = {
     "sim_node": ("medor_sim_bridge", "medor_sim_bridge.sim_node", "sim.yaml"),
     "dynamics_node": ("medor_dynamics", "medor_dynamics.dynamics_node", "dynamics.yaml"),
     "planner_node": ("medor_planner", "medor_planner.planner_node", "planner.yaml"),
+    "perception_node": ("medor_perception", "medor_perception.perception_node", "perception.yaml"),
 }
 
 

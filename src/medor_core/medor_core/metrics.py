@@ -121,3 +121,53 @@ def depth_coverage(depth: np.ndarray, intrinsics, table_depth: float, tolerance:
     cloth = np.isfinite(depth) & (depth < table_depth - tolerance)
     footprint = (table_depth / intrinsics.fx) * (table_depth / intrinsics.fy)
     return float(cloth.sum()) * footprint
+
+
+#: Raster cell of ``projected_area``, metres: 1 mm, a 0.5% area error on a 10 cm square.
+AREA_CELL_M = 0.001
+
+
+def projected_area(positions: np.ndarray, faces: np.ndarray, cell: float = AREA_CELL_M,
+                   half_extent: float | None = None) -> float:
+    """Table area in m^2 that the (V, 3) mesh with (F, 3) ``faces`` covers seen straight from above:
+    the union of its triangles projected onto the table plane, each area counted once however many
+    layers lie over it. Rasterised on cells of ``cell`` metres (a cell counts when its centre lies in
+    a projected triangle); with ``half_extent``, only the square |x|, |y| <= half_extent counts.
+
+    Written by hand (edge functions on each triangle's bounding cells, numpy) rather than taken from
+    trimesh's ``polygons.projected``, which unions the triangles with shapely, a dependency the
+    workspace does not have. About 20 ms for a garment's 500 faces at 1 mm."""
+    points = np.asarray(positions, dtype=np.float64)
+    triangles = np.asarray(faces, dtype=np.int64)
+    if points.ndim != 2 or points.shape[1] != 3 or triangles.ndim != 2 or triangles.shape[1] != 3:
+        raise InvalidDataError(f"positions (V, 3) and faces (F, 3) expected, got {points.shape} and {triangles.shape}")
+    if not np.isfinite(points).all():
+        raise InvalidDataError("positions: contains non-finite values")
+    if len(triangles) == 0:
+        return 0.0
+    if triangles.min() < 0 or triangles.max() >= len(points):
+        raise InvalidDataError(f"faces: indices must lie in [0, {len(points)})")
+    corners = points[triangles][:, :, :2]  # (F, 3, 2)
+    low, high = corners.reshape(-1, 2).min(axis=0), corners.reshape(-1, 2).max(axis=0)
+    if half_extent is not None:
+        low, high = np.maximum(low, -half_extent), np.minimum(high, half_extent)
+        if (high <= low).any():
+            return 0.0
+    shape = np.ceil((high - low) / cell).astype(int) + 1
+    covered = np.zeros(shape, dtype=bool)
+    # cell (i, j) has its centre at low + (i + 0.5, j + 0.5) * cell
+    first = np.clip(np.floor((corners.min(axis=1) - low) / cell - 0.5).astype(int), 0, shape - 1)
+    last = np.clip(np.ceil((corners.max(axis=1) - low) / cell - 0.5).astype(int), 0, shape - 1)
+    a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
+    twice_area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    for f in np.flatnonzero(np.abs(twice_area) > 1e-15):
+        i = np.arange(first[f, 0], last[f, 0] + 1)
+        j = np.arange(first[f, 1], last[f, 1] + 1)
+        x = low[0] + (i[:, None] + 0.5) * cell
+        y = low[1] + (j[None, :] + 0.5) * cell
+        sign = np.sign(twice_area[f])
+        inside = np.ones((len(i), len(j)), dtype=bool)
+        for p, q in ((a[f], b[f]), (b[f], c[f]), (c[f], a[f])):  # the centre on the inner side of each edge
+            inside &= sign * ((q[0] - p[0]) * (y - p[1]) - (q[1] - p[1]) * (x - p[0])) >= 0
+        covered[first[f, 0]:last[f, 0] + 1, first[f, 1]:last[f, 1] + 1] |= inside
+    return float(covered.sum()) * cell * cell

@@ -335,7 +335,10 @@ def make_garment(category: str, seed: int, resolution: float = DEFAULT_RESOLUTIO
     # front layer = pattern vertices 0..P-1; back layer = copies of the free ones
     back_index = np.arange(p)
     back_index[free] = p + np.arange(len(free))
-    faces = np.vstack([pattern.faces, back_index[pattern.faces][:, [0, 2, 1]]])
+    # the pattern is counter-clockwise in (u, v) and laid out as (x, z) with the front layer at +y, so
+    # its own winding faces into the garment: reversed on the front, kept on the back, every face is
+    # counter-clockwise seen from outside (positive signed volume, winding number +1 inside)
+    faces = np.vstack([pattern.faces[:, [0, 2, 1]], back_index[pattern.faces]])
     uv = np.vstack([pattern.points, pattern.points[free]])
     layer = np.concatenate([np.where(pattern.sewn, 0, 1), -np.ones(len(free), int)]).astype(np.int8)
 
