@@ -1,8 +1,11 @@
 """Node processes for the runners (there is no launch system): start one per node, watch, stop.
 
 ``start_node`` runs ``python -m <module> --ros-args --params-file <the package's installed config>
--p name:=value ...`` with its output in a log file; ``stop_nodes`` sends SIGINT (rclpy shuts the
-node down and its main() joins the workers), then SIGKILL after a grace period.
+-p name:=value ...`` with its output in a log file, in its own session (a Ctrl-C in the terminal
+reaches the runner, which stops the nodes in order) and set to receive SIGTERM when the runner dies
+(Linux ``PR_SET_PDEATHSIG``: a runner killed with SIGKILL leaves no node behind); ``stop_nodes``
+sends SIGINT (rclpy shuts the node down and its main() joins the workers), then SIGKILL after a
+grace period.
 """
 
 from __future__ import annotations
@@ -15,6 +18,18 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from medor_core.paths import package_config
+
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: SIGTERM when the parent dies (no-op where prctl is missing)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        pass
 
 #: The graph's nodes: name -> (package, module, config file).
 NODES = {
@@ -53,7 +68,8 @@ def start_node(name: str, overrides: dict, log_dir: Path, params_file: Path | No
     log = Path(log_dir) / f"{name}.log"
     with log.open("w") as out:
         process = subprocess.Popen(node_command(name, overrides, params_file), stdout=out, stderr=subprocess.STDOUT,
-                                   start_new_session=True, env={**os.environ, **(env or {})})
+                                   start_new_session=True, env={**os.environ, **(env or {})},
+                                   preexec_fn=_die_with_parent)
     return NodeProcess(name, process, log)
 
 
@@ -61,7 +77,8 @@ def start_program(name: str, command: list[str], log_dir: Path) -> NodeProcess:
     """Start any other program of the graph (the recorder) the same way."""
     log = Path(log_dir) / f"{name}.log"
     with log.open("w") as out:
-        process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, start_new_session=True)
+        process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, start_new_session=True,
+                                   preexec_fn=_die_with_parent)
     return NodeProcess(name, process, log)
 
 

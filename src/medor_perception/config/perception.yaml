@@ -3,6 +3,7 @@
 # (installed as share/medor_perception/config/perception.yaml). Ranges and meanings: perception_node.py PARAMETERS.
 perception_node:
   ros__parameters:
+    method: medor                # medor (the model) | vcd (the visible point cloud as the mesh, no model)
     category: Shirt              # Trousers | Shirt | Dress | Skirt | Jumpsuit
     checkpoint: ""               # a model.pt; "" = checkpoints.<category>
     checkpoints:                 # the shipped cpu models (relative paths: in share/medor_perception);

@@ -7,7 +7,8 @@ reconstructs it (``reconstruct.Reconstructor``: network, full-mesh extraction, t
 fine-tuning, planning mesh) and publishes /medor/mesh (ClothMesh, ``source: perception``: the
 planning mesh with canonical coordinates, rest positions and visibility, stamped with the depth
 frame's stamp), the mesh before fine-tuning on /medor/mesh_raw (``source: perception_raw``) and
-the full fine-tuned mesh as a ``visualization_msgs/Marker`` triangle list on /medor/mesh_marker.
+the full fine-tuned mesh as a ``visualization_msgs/Marker`` triangle list on /medor/mesh_marker,
+and the seconds of each stage on /medor/perception/timing (``diagnostic_msgs/DiagnosticStatus``).
 Frames that arrive while one is reconstructed replace the waiting one (counted as dropped). A
 frame that is malformed, has no cloth or yields no mesh is logged and gets no mesh; the node goes
 on. The model is the ``checkpoints.<category>`` parameter (or ``checkpoint``); a bad checkpoint
@@ -20,10 +21,12 @@ from __future__ import annotations
 
 import sys
 import threading
+import time
 from collections import OrderedDict
 from pathlib import Path
 
 import torch
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from geometry_msgs.msg import Point, TransformStamped
 from medor_msgs.msg import ClothMesh as ClothMeshMsg
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
@@ -36,7 +39,7 @@ from medor_core.camera import CameraPairing, PinholeCamera
 from medor_core.node_main import run_node
 from medor_core.parameters import ParameterSpec, declare_parameters, refuse_unappliable_changes
 from medor_core.paths import package_share
-from medor_core.qos import DEPTH_IMAGE_QOS, LATCHED_STATE_QOS, SENSOR_IMAGE_QOS
+from medor_core.qos import DEPTH_IMAGE_QOS, EVENT_QOS, LATCHED_STATE_QOS, SENSOR_IMAGE_QOS
 from medor_core.topics import (
     CAMERA_INFO_TOPIC,
     CAMERA_POSE_TOPIC,
@@ -44,15 +47,19 @@ from medor_core.topics import (
     MESH_MARKER_TOPIC,
     MESH_RAW_TOPIC,
     MESH_TOPIC,
+    PERCEPTION_TIMING_TOPIC,
 )
 from medor_core.types import CATEGORIES, ClothMesh, InvalidDataError
 from medor_core.worker import Worker
 from medor_perception.finetune import FinetuneConfig
+from medor_perception.point_cloud_mesh import point_cloud_mesh
 from medor_perception.preprocess import DEFAULT_MIN_HEIGHT_M
 from medor_perception.reconstruct import ReconstructionConfig, Reconstructor
 
 _FINETUNE = FinetuneConfig()
 PARAMETERS = [
+    ParameterSpec("method", "medor", "medor: reconstruct the full mesh (the model); vcd: the visible point cloud as "
+                  "the mesh (VCD-style baseline, no model)", choices=("medor", "vcd")),
     ParameterSpec("category", "Shirt", "garment category of the model to use", choices=CATEGORIES),
     ParameterSpec("checkpoint", "", "model.pt of medor-train-perception ('' = checkpoints.<category>)"),
     *[ParameterSpec(f"checkpoints.{c}", "", f"the {c} model; a relative path is taken in share/medor_perception")
@@ -115,15 +122,20 @@ class PerceptionNode(Node):
                                   table_weight=values["finetune_table_weight"])
         config = ReconstructionConfig(grid_resolution=values["grid_resolution"], finetune=finetune,
                                       min_height_m=values["min_height"], ransac=values["ransac_table"])
-        checkpoint = resolve_checkpoint(values)
-        self.reconstructor = Reconstructor(checkpoint, config, values["device"])
-        if self.reconstructor.category != values["category"]:
-            raise ValueError(f"{checkpoint}: field 'normalisers.category' is {self.reconstructor.category!r}, "
-                             f"the node's category is {values['category']!r}")
+        self.method, self.category = values["method"], values["category"]
+        self.min_height = values["min_height"]
+        self.reconstructor = None
+        if self.method == "medor":
+            checkpoint = resolve_checkpoint(values)
+            self.reconstructor = Reconstructor(checkpoint, config, values["device"])
+            if self.reconstructor.category != values["category"]:
+                raise ValueError(f"{checkpoint}: field 'normalisers.category' is {self.reconstructor.category!r}, "
+                                 f"the node's category is {values['category']!r}")
         self.worker = Worker("perception_node worker")
         self.cameras = CameraPairing()
         self.infos: OrderedDict[int, CameraInfo] = OrderedDict()  # recent CameraInfos by stamp
         self.lock = threading.Lock()
+        self.latest_image = None  # the newest image while the camera is not known yet
         self.waiting = None  # the newest frame not yet reconstructed
         self.dropped = 0
         group = MutuallyExclusiveCallbackGroup()
@@ -136,7 +148,9 @@ class PerceptionNode(Node):
         self.mesh_pub = self.create_publisher(ClothMeshMsg, MESH_TOPIC, LATCHED_STATE_QOS)
         self.raw_pub = self.create_publisher(ClothMeshMsg, MESH_RAW_TOPIC, LATCHED_STATE_QOS)
         self.marker_pub = self.create_publisher(Marker, MESH_MARKER_TOPIC, LATCHED_STATE_QOS)
-        self.get_logger().info(f"reconstructing {values['category']} with {checkpoint}")
+        self.timing_pub = self.create_publisher(DiagnosticStatus, PERCEPTION_TIMING_TOPIC, EVENT_QOS)
+        self.get_logger().info(f"reconstructing {values['category']} with {checkpoint}" if self.reconstructor else
+                               f"meshing the visible point cloud of the {values['category']} (VCD-style)")
 
     # -- callbacks: decode cheaply, keep the newest ----------------------------------------------
     def on_camera_info(self, msg: CameraInfo) -> None:
@@ -148,20 +162,35 @@ class PerceptionNode(Node):
         self.infos[codecs.stamp_from_msg(msg.header.stamp)] = msg
         while len(self.infos) > 16:
             self.infos.popitem(last=False)
+        self.schedule()
 
     def on_camera_pose(self, msg: TransformStamped) -> None:
         try:
             self.cameras.update_pose(codecs.camera_pose_from_msg(msg))
         except InvalidDataError as error:
             self.get_logger().warning(f"dropped a camera pose: {error}")
+            return
+        self.schedule()
 
     def on_image(self, msg: Image) -> None:
-        camera = self.cameras.camera()
-        if camera is None:
-            self.get_logger().warning(f"dropped a depth frame: {self.cameras.problem()}", throttle_duration_sec=5.0)
-            return
-        info = self.infos.get(codecs.stamp_from_msg(msg.header.stamp)) or next(reversed(self.infos.values()))
         with self.lock:
+            self.latest_image = msg
+        self.schedule()
+
+    def schedule(self) -> None:
+        """Hand the newest image to the worker once the camera is known (the latched image may come
+        before its CameraInfo or pose); an image still waiting is replaced and counted as dropped."""
+        camera = self.cameras.camera()
+        with self.lock:
+            msg, self.latest_image = self.latest_image, None
+            if msg is None:
+                return
+            if camera is None:
+                self.latest_image = msg  # kept until the camera is known
+                self.get_logger().info(f"waiting for the camera: {self.cameras.problem()}",
+                                       throttle_duration_sec=5.0)
+                return
+            info = self.infos.get(codecs.stamp_from_msg(msg.header.stamp)) or next(reversed(self.infos.values()))
             if self.waiting is not None:
                 self.dropped += 1
             self.waiting = (msg, info, camera)
@@ -177,7 +206,13 @@ class PerceptionNode(Node):
         stamp = codecs.stamp_from_msg(msg.header.stamp)
         try:
             frame = codecs.depth_from_image_msg(msg, info)
-            result = self.reconstructor(frame, PinholeCamera(frame.intrinsics, camera.world_from_camera))
+            camera = PinholeCamera(frame.intrinsics, camera.world_from_camera)
+            if self.reconstructor is None:
+                begin = time.perf_counter()
+                mesh = point_cloud_mesh(frame, camera, category=self.category, min_height=self.min_height)
+                self.publish_point_cloud_mesh(mesh, stamp, time.perf_counter() - begin)
+                return
+            result = self.reconstructor(frame, camera)
         except InvalidDataError as error:  # malformed, no cloth, no mesh
             self.get_logger().warning(f"no mesh for the frame of stamp {stamp}: {error}")
             return
@@ -188,9 +223,21 @@ class PerceptionNode(Node):
         self.raw_pub.publish(codecs.cloth_mesh_to_msg(result.mesh_raw))
         self.mesh_pub.publish(codecs.cloth_mesh_to_msg(result.mesh))
         self.marker_pub.publish(self.marker(result.full))
+        self.timing_pub.publish(DiagnosticStatus(
+            name="perception_node", message=f"the frame of stamp {stamp}",
+            values=[KeyValue(key="stamp_ns", value=str(stamp)), KeyValue(key="vertices", value=str(result.mesh.num_vertices)),
+                    *[KeyValue(key=f"{stage}_s", value=f"{seconds:.4f}") for stage, seconds in result.seconds.items()]]))
         times = ", ".join(f"{k} {v:.2f} s" for k, v in result.seconds.items())
         self.get_logger().info(f"mesh of {result.mesh.num_vertices} vertices for the frame of stamp {stamp} "
                                f"({times}; {self.dropped} frames dropped so far)")
+
+    def publish_point_cloud_mesh(self, mesh: ClothMesh, stamp: int, seconds: float) -> None:
+        self.mesh_pub.publish(codecs.cloth_mesh_to_msg(mesh))
+        self.marker_pub.publish(self.marker(mesh))
+        self.timing_pub.publish(DiagnosticStatus(name="perception_node", message=f"the frame of stamp {stamp}",
+                                                 values=[KeyValue(key="stamp_ns", value=str(stamp)),
+                                                         KeyValue(key="extraction_s", value=f"{seconds:.4f}")]))
+        self.get_logger().info(f"point-cloud mesh of {mesh.num_vertices} vertices for the frame of stamp {stamp}")
 
     def marker(self, mesh: ClothMesh) -> Marker:
         marker = Marker(ns="medor_reconstruction", id=0, type=Marker.TRIANGLE_LIST, action=Marker.ADD)

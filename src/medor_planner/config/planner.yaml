@@ -6,6 +6,8 @@ planner_node:
     task: flattening             # flattening | canonicalization
     num_candidates: 500          # paper: 500 + a no-op (may change at run time)
     seed: 0
+    include_noop: true           # the paper adds a no-op; the Random baseline does not
+    rollouts_service: /medor/predict_rollouts   # /sim/predict_rollouts: the simulator itself (a ceiling)
     method: medor                # carried by goals and /medor/decision
     in_process: false            # true: run the rollout engine here instead of calling dynamics_node
     model: xpbd                  # in-process model: xpbd | gnn

@@ -72,6 +72,9 @@ PARAMETERS = [
     ParameterSpec("num_candidates", 500, "sampled actions per decision (paper: 500), plus a no-op", low=1, high=4096,
                   read_only=False),
     ParameterSpec("seed", 0, "seed of the action sampler", low=0, high=2**32 - 1),
+    ParameterSpec("include_noop", True, "add the no-op to the candidates (the paper does; Random does not)"),
+    ParameterSpec("rollouts_service", PREDICT_ROLLOUTS_SERVICE,
+                  "the dynamics service: /medor/predict_rollouts, or /sim/predict_rollouts (the simulator: a ceiling)"),
     ParameterSpec("method", "medor", "method name carried by goals and decisions (medor, oracle, vcd, ...)"),
     ParameterSpec("in_process", False, "run the rollout engine in this process instead of calling dynamics_node"),
     ParameterSpec("model", "xpbd", "in-process model", choices=("xpbd", "gnn")),
@@ -124,7 +127,7 @@ class PlannerNode(Node):
         self.decision_pub = self.create_publisher(PlannerDecisionMsg, DECISION_TOPIC, EVENT_QOS)
         self.marker_pub = self.create_publisher(MarkerArray, MARKERS_TOPIC, LATCHED_STATE_QOS)
         self.dynamics = None if self.predict_locally else self.create_client(
-            PredictRollouts, PREDICT_ROLLOUTS_SERVICE, callback_group=MutuallyExclusiveCallbackGroup())
+            PredictRollouts, values["rollouts_service"], callback_group=MutuallyExclusiveCallbackGroup())
         self.executor_client = None if values["dry_run"] else ActionClient(
             self, PickPlace, PICK_PLACE_ACTION, callback_group=MutuallyExclusiveCallbackGroup(),
             goal_service_qos_profile=GOAL_SERVICE_QOS, cancel_service_qos_profile=GOAL_SERVICE_QOS)
@@ -138,7 +141,8 @@ class PlannerNode(Node):
 
     @staticmethod
     def loop_config(values: dict) -> LoopConfig:
-        planner = PlannerConfig(task=values["task"], sampler=SamplerConfig(num_candidates=values["num_candidates"]))
+        planner = PlannerConfig(task=values["task"], sampler=SamplerConfig(num_candidates=values["num_candidates"],
+                                                                           include_noop=values["include_noop"]))
         limits = MeshLimits(max_vertices=values["max_vertices"], max_abs_coordinate=values["max_abs_coordinate"])
         return LoopConfig(planner=planner, limits=limits, rollouts_timeout_s=values["rollouts_timeout_s"],
                           goal_timeout_s=values["goal_timeout_s"], retry_delay_s=values["retry_delay_s"],

@@ -15,7 +15,10 @@ Protocol (paper and MEDOR's SoftGym fork, DESIGN.md section 6):
 - canonical goal set: the canonical pose rotated about its vertical axis by k 360 / order
   (Table 6), laid down and dropped at 10 g (ref code: 20 g, which pushes MuJoCo's soft contacts
   2 cm into the table);
-- flattening test states keep C_0 / C_max < 0.7 (ref code).
+- flattening test states keep C_0 / C_max < 0.7 (ref code), from random drops (the flattened
+  pose with random pulls passes that filter once in six attempts);
+- coverage, for C_0, C_t and C_max alike, is ``medor_core.metrics.projected_area`` of the sim mesh:
+  the table area its triangles cover seen from above (README: "Coverage").
 
 Test-state sets are generated once per (category, task, seed) and saved (``save_test_states``),
 so that every method is evaluated on the same states.
@@ -26,7 +29,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -34,15 +37,10 @@ from scipy.spatial.transform import Rotation
 
 from medor_core.camera import PinholeCamera
 from medor_core.canonical import lying_pose, symmetry_yaws
-from medor_core.metrics import coverage
+from medor_core.metrics import projected_area
 from medor_core.raycast import render
 from medor_sim_bridge.garments import DEFAULT_RESOLUTION_M, Garment, make_garment
 from medor_sim_bridge.world import ClothWorld, NothingToGrabError, PrimitiveParams
-
-#: Coverage radius of the evaluation metric on the sim mesh. The paper uses Flex's particle radius,
-#: 0.005 m, on meshes of ~5 mm spacing; the sim mesh here is ~18 mm apart, where 0.005 m discs
-#: would leave a flat garment mostly uncovered. 0.01 m (the planner's radius) covers it.
-EVAL_COVERAGE_RADIUS_M = 0.01
 
 
 @dataclass(frozen=True)
@@ -207,11 +205,14 @@ def generate_test_state(world: ClothWorld, camera: PinholeCamera, spec: TestStat
     garment = make_garment(spec.category, garment_seed, spec.resolution)
     world.load(garment)
     goals = goal_set(world, garment, spec.params)
-    coverage_max = coverage(goals[0], EVAL_COVERAGE_RADIUS_M)
+    coverage_max = projected_area(goals[0], garment.faces)
     rng = np.random.default_rng([spec.seed, index])
+    params = spec.params
+    if spec.task == "flattening":  # a random drop: the flattened pose + random pulls rarely leaves C_0 / C_max
+        params = replace(params, flat_probability=0.0)  # below 0.7 (measured: 1 in 6 attempts; drops 5 in 6)
     for _ in range(spec.params.max_attempts):
-        positions = random_initial_state(world, garment, camera, rng, spec.params, primitive, goals[0])
-        coverage_0 = coverage(positions, EVAL_COVERAGE_RADIUS_M)
+        positions = random_initial_state(world, garment, camera, rng, params, primitive, goals[0])
+        coverage_0 = projected_area(positions, garment.faces)
         if spec.task != "flattening" or coverage_0 < spec.params.max_coverage_ratio * coverage_max:
             return TestState(spec.category, garment_seed, spec.resolution, positions.astype(np.float32),
                              float(coverage_0), float(coverage_max), goals)

@@ -5,10 +5,13 @@ sent while one runs is rejected), executed by the node's worker thread with feed
 picker position, progress) every 0.1 s of simulated time; a cancel releases the cloth where it is
 and lets it settle. Every goal ends with a fresh frame published first and a result that names
 its stamp. Serves /sim/reset (medor_msgs/srv/ResetEpisode) on the same worker, after ending a
-running goal. Publishes (medor_core.qos) the depth frame /camera/depth/image_raw (32FC1),
+running goal. Serves /sim/predict_rollouts (medor_msgs/srv/PredictRollouts on the planning mesh):
+each candidate simulated in a second world from the current state, the evaluation's ceiling
+("the simulator as the dynamics model"). Publishes (medor_core.qos) the depth frame /camera/depth/image_raw (32FC1),
 /camera/depth/camera_info, the camera pose /camera/depth/camera_pose and the ground truth
-/sim/cloth_state (medor_msgs/ClothMesh, planning mesh) after every reset and goal, and its
-heartbeat /medor/pick_place/alive.
+/sim/cloth_state (medor_msgs/ClothMesh, planning mesh) and /sim/cloth_state_full (the simulator's
+own mesh, for the evaluation's metrics) after every reset and goal, and its heartbeat
+/medor/pick_place/alive.
 
 Run: ``python -m medor_sim_bridge.sim_node --ros-args --params-file <share>/medor_sim_bridge/config/sim.yaml``
 (``ros2 run medor_sim_bridge sim_node ...`` on a ROS install).
@@ -21,7 +24,7 @@ import threading
 
 from medor_msgs.action import PickPlace
 from medor_msgs.msg import ClothMesh as ClothMeshMsg
-from medor_msgs.srv import ResetEpisode
+from medor_msgs.srv import PredictRollouts, ResetEpisode
 from geometry_msgs.msg import TransformStamped
 from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
@@ -36,11 +39,13 @@ from medor_core.qos import DEPTH_IMAGE_QOS, GOAL_SERVICE_QOS, LATCHED_STATE_QOS
 from medor_core.topics import (
     CAMERA_INFO_TOPIC,
     CAMERA_POSE_TOPIC,
+    CLOTH_FULL_TOPIC,
     CLOTH_STATE_TOPIC,
     DEPTH_IMAGE_TOPIC,
     PICK_PLACE_ACTION,
     PICK_PLACE_HEARTBEAT_TOPIC,
     RESET_SERVICE,
+    SIM_ROLLOUTS_SERVICE,
 )
 from medor_core.types import (
     CLOTH_KINDS,
@@ -55,7 +60,11 @@ from medor_core.types import (
 from medor_core.worker import Worker, await_job
 from medor_core.workspace import CAMERA_OPTICAL_FRAME
 from medor_sim_bridge.sim_session import SimConfig, SimSession
-from medor_sim_bridge.world import BACKENDS, PrimitiveParams
+from medor_sim_bridge.simulated_rollouts import SimulatedRollouts, simulated_rollouts_from_session
+from medor_sim_bridge.world import BACKENDS, PrimitiveParams, WorldConfig
+
+#: The largest request /sim/predict_rollouts takes: each candidate is a full simulated pick-and-place.
+MAX_SIMULATED_ROLLOUTS = 200
 
 PARAMETERS = [
     ParameterSpec("backend", SimConfig.backend, "cloth simulator: mujoco (meets the quality bar) or pybullet",
@@ -111,12 +120,16 @@ class SimNode(Node):
         self.info_pub = self.create_publisher(CameraInfo, CAMERA_INFO_TOPIC, LATCHED_STATE_QOS)
         self.pose_pub = self.create_publisher(TransformStamped, CAMERA_POSE_TOPIC, LATCHED_STATE_QOS)
         self.cloth_pub = self.create_publisher(ClothMeshMsg, CLOTH_STATE_TOPIC, LATCHED_STATE_QOS)
+        self.full_pub = self.create_publisher(ClothMeshMsg, CLOTH_FULL_TOPIC, LATCHED_STATE_QOS)
         self.goal_group = MutuallyExclusiveCallbackGroup()
         self.action_server = ActionServer(
             self, PickPlace, PICK_PLACE_ACTION, execute_callback=self.execute, goal_callback=self.on_goal,
             cancel_callback=self.on_cancel, callback_group=self.goal_group,
             goal_service_qos_profile=GOAL_SERVICE_QOS, cancel_service_qos_profile=GOAL_SERVICE_QOS)
         self.create_service(ResetEpisode, RESET_SERVICE, self.on_reset,
+                            callback_group=MutuallyExclusiveCallbackGroup())
+        self.simulated = SimulatedRollouts(WorldConfig(backend=config.backend), primitive)
+        self.create_service(PredictRollouts, SIM_ROLLOUTS_SERVICE, self.on_simulated_rollouts,
                             callback_group=MutuallyExclusiveCallbackGroup())
         if values["idle_publish_hz"] > 0:
             self.create_timer(1.0 / values["idle_publish_hz"], self.publish_if_idle)
@@ -144,6 +157,7 @@ class SimNode(Node):
         self.depth_pub.publish(image)
         self.info_pub.publish(codecs.camera_info_to_msg(observation.depth.intrinsics, self.camera_frame_id, stamp))
         self.cloth_pub.publish(codecs.cloth_mesh_to_msg(observation.cloth))
+        self.full_pub.publish(codecs.cloth_mesh_to_msg(observation.full))
         return stamp
 
     def publish_if_idle(self) -> None:
@@ -220,6 +234,26 @@ class SimNode(Node):
         self.get_logger().info(f"reset: {result.message}")
         return codecs.episode_result_to_response(result, response)
 
+    # -- the simulator as the dynamics model (an evaluation ceiling) ------------------------------
+    async def on_simulated_rollouts(self, request, response):
+        """Each candidate run in a second world from the current state (the worker, between goals)."""
+        try:
+            rollout_request = codecs.rollout_request_from_msg(request)
+            if rollout_request.num_actions > MAX_SIMULATED_ROLLOUTS:
+                raise InvalidDataError(f"num_actions: {rollout_request.num_actions} exceeds the "
+                                       f"{MAX_SIMULATED_ROLLOUTS} candidates the simulator rolls out")
+        except InvalidDataError as error:
+            return codecs.rollout_error_to_response(str(error), response)
+        try:
+            result = await await_job(self.executor, self.worker, simulated_rollouts_from_session, self.session,
+                                     rollout_request, self.simulated)
+        except Exception as error:  # noqa: BLE001 - the service must answer and survive
+            return codecs.rollout_error_to_response(f"{type(error).__name__}: {error}", response)
+        if result is None:
+            return codecs.rollout_error_to_response("sim_node is shutting down", response)
+        self.get_logger().info(f"simulated {rollout_request.num_actions} rollouts in {result.compute_time_s:.1f} s")
+        return codecs.rollout_result_to_response(result, response)
+
     def run_reset(self, episode: EpisodeRequest):
         self.preempt.clear()  # the goals before this reset have ended
         result = self.session.reset(episode)
@@ -230,6 +264,7 @@ class SimNode(Node):
     def destroy_node(self):
         self.worker.stop()  # ends a running goal at its next step, joins the thread
         self.action_server.destroy()
+        self.simulated.close()
         self.session.close()
         return super().destroy_node()
 

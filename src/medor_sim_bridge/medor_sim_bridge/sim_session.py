@@ -104,7 +104,7 @@ class SimConfig:
 class Observation:
     depth: DepthFrame
     cloth: ClothMesh  # planning mesh, ground truth
-    sim_positions: np.ndarray  # (V, 3) float32, the dense sim mesh
+    full: ClothMesh  # the dense sim mesh, ground truth in the garment's vertex order
 
 
 class GoalStopped(Exception):
@@ -218,12 +218,17 @@ class SimSession:
             positions = self.world.positions()
             frame = render(self.camera, positions, self.garment.faces)
             depth = DepthFrame(frame.depth, self.camera.intrinsics, stamp_ns=stamp_ns)
-            return Observation(depth=depth, cloth=self._cloth_mesh(stamp_ns, positions),
-                               sim_positions=positions.astype(np.float32))
+            visible = visible_vertices(self.camera, positions, self.garment.faces)
+            full = ClothMesh(positions=positions, faces=self.garment.faces,
+                             canonical_coords=self.garment.canonical_coords, rest_positions=self.garment.rest_positions,
+                             visibility=visible, category=self.garment.category, source="sim_ground_truth",
+                             stamp_ns=stamp_ns)
+            return Observation(depth=depth, cloth=self._cloth_mesh(stamp_ns, positions, visible), full=full)
 
-    def _cloth_mesh(self, stamp_ns: int = 0, positions: np.ndarray | None = None) -> ClothMesh:
+    def _cloth_mesh(self, stamp_ns: int = 0, positions: np.ndarray | None = None,
+                    visible: np.ndarray | None = None) -> ClothMesh:
         positions = self.world.positions() if positions is None else positions
-        visible = visible_vertices(self.camera, positions, self.garment.faces)
+        visible = visible_vertices(self.camera, positions, self.garment.faces) if visible is None else visible
         registration = self.planning.registration
         return ClothMesh(positions=positions[registration], faces=self.planning.faces,
                          canonical_coords=self.garment.canonical_coords[registration],
@@ -268,6 +273,10 @@ class SimSession:
                 return PickPlaceResult(PickPlaceOutcome.INVALID_GOAL, problem)
             params = self.config.primitive
             before = self.world.positions()
+            # from the positions alone (velocities and solver warm starts cleared), so that a goal's
+            # outcome depends on the state as saved and published: a resumed episode goes on exactly,
+            # and /sim/predict_rollouts (the same from a fresh world) predicts it exactly
+            self.world.load(self.garment, before)
 
             def on_step(step: int, total: int, picker) -> None:
                 if step % FEEDBACK_EVERY_STEPS and step != total:

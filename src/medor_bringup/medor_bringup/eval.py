@@ -1,0 +1,466 @@
+"""``medor-eval``: the paper's Table 1 in one resumable command, every method on the same test states.
+
+For each chosen category and task it makes (once, saved under ``<out>/test_states``) a fixed set of
+test states from garment seeds never trained on (``--test-seed`` 20: garment seeds from 2 000 000;
+training uses the seeds below 1 000 000, perception's held-out frames 1 000 000 and up); flattening
+states keep C_0 / C_max < 0.7 (paper). Then it drives the node graph, one process per node, for
+every method on the very same states:
+
+- ``random``: the planner's sampler, one candidate, no no-op (ground-truth mesh for its pick);
+- ``vcd``: the visible point cloud as the graph (perception_node ``method: vcd``), same dynamics
+  and planner;
+- ``medor_noft``: perception without test-time fine-tuning;
+- ``medor``: perception with it;
+- ``oracle``: the simulator's ground-truth planning mesh;
+- ``ceiling``: the ground-truth mesh and the simulator itself as the dynamics (``/sim/predict_rollouts``,
+  ``--ceiling-candidates`` candidates, each run in a copy of the simulation from the current state).
+
+An episode: reset sim_node to the test state, wait for the mesh the method plans on to show the
+reset frame, start planner_node (seeded by the state), then after each finished decision read the
+simulator's full mesh at the frame the result names and compute the task metric and NI; stop the
+planner after ``--actions`` (or early at NI >= 0.95 with ``--early-stop``, the reference code's
+rule; later columns repeat the last value). Each episode's line is appended to ``results.jsonl``
+(locked, fsynced) with the per-decision timings (perception, fine-tuning, sampling, rollouts,
+scoring, execution); a restart skips the episodes there. ``--workers N`` runs N graphs in parallel,
+each on its own ROS domain. Methods that need a perception model the category lacks are reported
+as missing. Outputs: ``results.jsonl``, ``table.md`` (the paper's layout, its numbers beside ours),
+``ni_<category>.png``, ``episodes/<method>-<category>-<task>-<state>.png`` (depth strips).
+``--smoke``: one Shirt flattening state, one action, Random and Oracle, XPBD and small settings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from medor_bringup.evaluation import (
+    METHOD_LABELS,
+    METHODS,
+    NEEDS_PERCEPTION_MODEL,
+    Episode,
+    EpisodeResult,
+    ResultsStore,
+    normalized_improvement,
+    plan_episodes,
+    plot_ni,
+    table_markdown,
+)
+from medor_bringup.processes import NodeProcess, start_node, stop_nodes
+
+#: Garment seeds of the test states: seed * 100 000 + index (episodes.generate_test_state).
+TEST_SEED = 20
+EARLY_STOP_NI = 0.95
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """What the graph runs with (the same for every method, but what defines the method)."""
+
+    actions: int = 3
+    candidates: int = 500
+    ceiling_candidates: int = 20
+    model: str = "xpbd"
+    checkpoint: str = ""
+    resolution: float = 0.018
+    move_steps: int = 50
+    settle_steps: int = 30
+    early_stop: bool = False
+    timeout_s: float = 900.0
+    perception_params: dict = field(default_factory=dict)
+    dynamics_params: dict = field(default_factory=dict)
+
+
+def test_state_file(out: Path, category: str, task: str) -> Path:
+    return out / "test_states" / f"{category.lower()}-{task}.npz"
+
+
+def make_test_states(out: Path, categories, tasks, count: int, seed: int, resolution: float) -> None:
+    """Generate the missing test-state files (atomic; the same seed gives the same states)."""
+    from tqdm import tqdm
+
+    from medor_core.camera import PinholeCamera
+    from medor_sim_bridge.episodes import TestStateSpec, generate_test_state, load_test_states, save_test_states
+    from medor_sim_bridge.world import WorldConfig, make_world
+
+    world = None
+    for category in categories:
+        for task in tasks:
+            path = test_state_file(out, category, task)
+            if path.exists() and len(load_test_states(path)) >= count:
+                continue
+            path.parent.mkdir(parents=True, exist_ok=True)
+            world = world or make_world(WorldConfig())
+            spec = TestStateSpec(category, task, count, seed, resolution)
+            states = [generate_test_state(world, PinholeCamera.top_down(), spec, i)
+                      for i in tqdm(range(count), desc=f"test states {category} {task}", unit="state")]
+            save_test_states(path, states)
+    if world is not None:
+        world.close()
+
+
+def missing_methods(methods, categories, tasks) -> dict[tuple, str]:
+    """(category, task, method) -> why it cannot run (no perception model of the category)."""
+    from medor_perception.perception_node import configured_checkpoint
+
+    missing = {}
+    for category in categories:
+        if configured_checkpoint(category) is None:
+            for method in methods:
+                if method in NEEDS_PERCEPTION_MODEL:
+                    for task in tasks:
+                        missing[(category, task, method)] = f"no perception model of {category}"
+    return missing
+
+
+# --- one worker: graphs and episodes ---------------------------------------------------------------
+
+class Watcher:
+    """The runner's own node: the reset client and what it needs to see of the graph."""
+
+    def __init__(self):
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticStatus
+        from medor_msgs.msg import ClothMesh as ClothMeshMsg
+        from medor_msgs.msg import PlannerDecision
+        from medor_msgs.srv import ResetEpisode
+        from rclpy.executors import SingleThreadedExecutor
+        from sensor_msgs.msg import CameraInfo, Image
+
+        from medor_core import codecs, qos, topics
+
+        self.codecs = codecs
+        self.node = rclpy.create_node("medor_eval")
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+        self.full, self.planning, self.perceived, self.images = {}, {}, {}, {}
+        self.info = None
+        self.decisions, self.timings = [], {}
+        stamp = lambda msg: codecs.stamp_from_msg(msg.header.stamp)  # noqa: E731
+        self.node.create_subscription(ClothMeshMsg, topics.CLOTH_FULL_TOPIC,
+                                      lambda m: self.full.__setitem__(stamp(m), m), qos.LATCHED_STATE_QOS)
+        self.node.create_subscription(ClothMeshMsg, topics.CLOTH_STATE_TOPIC,
+                                      lambda m: self.planning.__setitem__(stamp(m), m), qos.LATCHED_STATE_QOS)
+        self.node.create_subscription(ClothMeshMsg, topics.MESH_TOPIC,
+                                      lambda m: self.perceived.__setitem__(stamp(m), m), qos.LATCHED_STATE_QOS)
+        self.node.create_subscription(Image, topics.DEPTH_IMAGE_TOPIC,
+                                      lambda m: self.images.__setitem__(stamp(m), m), qos.DEPTH_IMAGE_QOS)
+        self.node.create_subscription(CameraInfo, topics.CAMERA_INFO_TOPIC, lambda m: setattr(self, "info", m),
+                                      qos.LATCHED_STATE_QOS)
+        self.node.create_subscription(PlannerDecision, topics.DECISION_TOPIC,
+                                      lambda m: self.decisions.append(codecs.planner_decision_from_msg(m)),
+                                      qos.EVENT_QOS)
+        self.node.create_subscription(DiagnosticStatus, topics.PERCEPTION_TIMING_TOPIC, self.on_timing, qos.EVENT_QOS)
+        self.reset = self.node.create_client(ResetEpisode, topics.RESET_SERVICE)
+
+    def on_timing(self, msg) -> None:
+        values = {kv.key: kv.value for kv in msg.values}
+        if "stamp_ns" in values:
+            self.timings[int(values["stamp_ns"])] = {k: float(v) for k, v in values.items() if k.endswith("_s")}
+
+    def wait(self, condition, what: str, timeout: float, nodes: list[NodeProcess]) -> None:
+        deadline = time.monotonic() + timeout
+        while not condition():
+            for n in nodes:
+                if n.exited():
+                    raise RuntimeError(f"{n.name} exited ({n.process.returncode}) waiting for {what}:\n{n.tail()}")
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"timed out waiting for {what}")
+            self.executor.spin_once(timeout_sec=0.05)
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+
+
+class Graph:
+    """The long-lived nodes of one (category, task, method): sim_node, dynamics_node, perception_node."""
+
+    def __init__(self, out: Path, category: str, task: str, method: str, settings: EvalSettings, log_dir: Path):
+        self.category, self.task, self.method, self.settings = category, task, method, settings
+        self.log_dir = log_dir
+        sim = {"category": category, "task": task, "initial_state_mode": "test_set", "resolution": settings.resolution,
+               "test_state_file": test_state_file(out, category, task), "move_steps": settings.move_steps,
+               "settle_steps": settings.settle_steps}
+        self.nodes = [start_node("sim_node", sim, log_dir)]
+        if method != "ceiling":
+            self.nodes.append(start_node("dynamics_node", {"model": settings.model,
+                                                           "checkpoint": settings.checkpoint or '""',
+                                                           **settings.dynamics_params}, log_dir))
+        if method in ("vcd", "medor_noft", "medor"):
+            params = {"category": category, **settings.perception_params}
+            if method == "vcd":
+                params["method"] = "vcd"
+            if method == "medor_noft":
+                params["finetune_iterations"] = 0
+            self.nodes.append(start_node("perception_node", params, log_dir))
+        self.planner: NodeProcess | None = None
+
+    @property
+    def mesh_topic(self) -> str:
+        from medor_core.topics import CLOTH_STATE_TOPIC, MESH_TOPIC
+
+        return MESH_TOPIC if self.method in ("vcd", "medor_noft", "medor") else CLOTH_STATE_TOPIC
+
+    def start_planner(self, seed: int) -> None:
+        from medor_core.topics import SIM_ROLLOUTS_SERVICE
+
+        settings = self.settings
+        params = {"mesh_topic": self.mesh_topic, "task": self.task, "seed": seed, "max_actions": settings.actions,
+                  "method": self.method, "num_candidates": settings.candidates, "goal_timeout_s": settings.timeout_s,
+                  "rollouts_timeout_s": settings.timeout_s}
+        if self.method == "random":
+            params.update(num_candidates=1, include_noop=False)
+        if self.method == "ceiling":
+            params.update(num_candidates=settings.ceiling_candidates, rollouts_service=SIM_ROLLOUTS_SERVICE)
+        self.planner = start_node("planner_node", params, self.log_dir)
+
+    def stop_planner(self) -> None:
+        if self.planner is not None:
+            stop_nodes([self.planner])
+            self.planner = None
+
+    def processes(self) -> list[NodeProcess]:
+        return self.nodes + ([self.planner] if self.planner else [])
+
+    def close(self) -> None:
+        self.stop_planner()
+        stop_nodes(self.nodes)
+
+
+def run_episode(watcher: Watcher, graph: Graph, episode: Episode, state, out: Path) -> EpisodeResult:
+    """One episode on a running graph; ``state``: the TestState (goals, C_max)."""
+    from medor_msgs.srv import ResetEpisode
+
+    from medor_core.depth_strip import write_depth_strip
+    from medor_core.metrics import canonical_distance, projected_area
+
+    codecs = watcher.codecs
+    settings = graph.settings
+    begin = time.monotonic()
+    latest = max(watcher.full, default=-1)
+    request = ResetEpisode.Request(category=episode.category, task=episode.task, initial_state_mode="test_set",
+                                   test_state_index=episode.state)
+    future = watcher.reset.call_async(request)
+    watcher.wait(future.done, "the reset", settings.timeout_s, graph.processes())
+    if not future.result().success:
+        raise RuntimeError(f"reset to test state {episode.state} failed: {future.result().message}")
+    watcher.wait(lambda: max(watcher.full, default=-1) > latest, "the reset frame", settings.timeout_s,
+                 graph.processes())
+    reset_stamp = max(watcher.full)
+    planned_on = watcher.perceived if graph.mesh_topic.startswith("/medor") else watcher.planning
+    watcher.wait(lambda: reset_stamp in planned_on, f"the mesh of the reset frame on {graph.mesh_topic}",
+                 settings.timeout_s, graph.processes())
+
+    def metric_at(stamp: int) -> float:
+        full = codecs.cloth_mesh_from_msg(watcher.full[stamp])
+        if episode.task == "flattening":
+            return projected_area(full.positions, full.faces)
+        return canonical_distance(full.positions, state.goals)
+
+    first = codecs.cloth_mesh_from_msg(watcher.full[reset_stamp])
+    c_0 = projected_area(first.positions, first.faces) if episode.task == "flattening" else None
+    d_0 = canonical_distance(first.positions, state.goals) if episode.task == "canonicalization" else None
+    c_max = float(state.coverage_max) if episode.task == "flattening" else None
+    watcher.decisions.clear()
+    graph.start_planner(seed=episode.state)
+    metrics, nis, outcomes, timings, stamps = [], [], [], [], [reset_stamp]
+    early = False
+    try:
+        for k in range(settings.actions):
+            finished = lambda: [d for d in watcher.decisions if d.state.is_final]  # noqa: E731
+            watcher.wait(lambda: len(finished()) > k, f"the end of action {k + 1}", settings.timeout_s,
+                         graph.processes())
+            decision = finished()[k]
+            stamp = decision.first_frame_stamp_ns
+            watcher.wait(lambda: stamp in watcher.full, "the frame after the action", settings.timeout_s,
+                         graph.processes())
+            value = metric_at(stamp)
+            metrics.append(value)
+            nis.append(normalized_improvement(episode.task, value, c_0 or np.nan, c_max or np.nan, d_0 or np.nan))
+            outcomes.append(f"{decision.state.name.lower()}/{decision.outcome.name.lower()}")
+            perception = watcher.timings.get(decision.stamp_ns, {})
+            timings.append({"perception_s": perception.get("network_s", 0.0) + perception.get("extraction_s", 0.0),
+                            "finetune_s": perception.get("finetune_s", 0.0), "sampling_s": decision.sampling_s,
+                            "rollouts_s": decision.rollouts_s, "scoring_s": decision.scoring_s,
+                            "execution_s": decision.execution_s})
+            stamps.append(stamp)
+            if settings.early_stop and nis[-1] >= EARLY_STOP_NI and k + 1 < settings.actions:
+                early = True
+                metrics += [value] * (settings.actions - k - 1)
+                nis += [nis[-1]] * (settings.actions - k - 1)
+                break
+    finally:
+        graph.stop_planner()
+    if watcher.info is not None:
+        frames = [codecs.depth_from_image_msg(watcher.images[s], watcher.info) for s in stamps if s in watcher.images]
+        actions = [d.action for d in [d for d in watcher.decisions if d.state.is_final]][: len(frames) - 1]
+        titles = ["start"] + [f"after {k + 1}: NI {ni:+.2f}" for k, ni in enumerate(nis[: len(frames) - 1])]
+        strip = out / "episodes" / f"{episode.method}-{episode.category.lower()}-{episode.task}-{episode.state}.png"
+        strip.parent.mkdir(parents=True, exist_ok=True)
+        write_depth_strip(strip, frames, actions, titles, f"{METHOD_LABELS[episode.method]}: {episode.category} "
+                                                          f"{episode.task}, test state {episode.state}")
+    return EpisodeResult(method=episode.method, category=episode.category, task=episode.task, state=episode.state,
+                         metric=[float(m) for m in metrics], ni=[float(n) for n in nis], c_0=c_0, c_max=c_max, d_0=d_0,
+                         outcomes=outcomes, timings=timings, seconds=time.monotonic() - begin, early_stop=early)
+
+
+def run_worker(out: Path, episodes: list[Episode], settings: EvalSettings, progress: bool = True) -> None:
+    """Run ``episodes`` (this process's ROS domain), a graph per (category, task, method) group."""
+    import rclpy
+    from tqdm import tqdm
+
+    from medor_sim_bridge.episodes import load_test_states
+
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    store = ResultsStore(out / "results.jsonl")
+    log_dir = Path(tempfile.mkdtemp(prefix="medor-eval-"))
+    rclpy.init(args=sys.argv[:1])
+    watcher = Watcher()
+    bar = tqdm(total=len(episodes), unit="episode", disable=not progress)
+    try:
+        groups: dict[tuple, list[Episode]] = {}
+        for episode in episodes:
+            groups.setdefault((episode.category, episode.task, episode.method), []).append(episode)
+        for (category, task, method), group in groups.items():
+            states = load_test_states(test_state_file(out, category, task))
+            graph = Graph(out, category, task, method, settings, log_dir)
+            try:
+                watcher.wait(lambda: watcher.reset.service_is_ready(), "sim_node", settings.timeout_s, graph.nodes)
+                for episode in group:
+                    bar.set_description(f"{method} {category} {task} {episode.state}")
+                    result = run_episode(watcher, graph, episode, states[episode.state], out)
+                    store.append(result.to_json())
+                    bar.update(1)
+            finally:
+                graph.close()
+    finally:
+        bar.close()
+        watcher.close()
+        rclpy.try_shutdown()
+
+
+# --- the command ---------------------------------------------------------------------------------
+
+def write_outputs(out: Path, actions: int, missing: dict) -> str:
+    rows = ResultsStore(out / "results.jsonl").read()
+    table = table_markdown(rows, actions, missing, header="# medor-eval: normalized improvement (NI), mean ± std "
+                                                          "over the test states; [the paper's Table 1]")
+    tmp = out / ".table.md.tmp"
+    tmp.write_text(table)
+    os.replace(tmp, out / "table.md")
+    for category in sorted({r["category"] for r in rows}):
+        plot_ni(out / f"ni_{category.lower()}.png", rows, category, actions)
+    return table
+
+
+def parse_params(items: list[str], parser, flag: str) -> dict:
+    params = {}
+    for item in items:
+        name, separator, value = item.partition(":=")
+        if not separator or not name:
+            parser.error(f"{flag} {item!r}: expected NAME:=VALUE")
+        params[name] = value
+    return params
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("runs") / "eval")
+    parser.add_argument("--categories", nargs="+", default=["Trousers", "Shirt"])
+    parser.add_argument("--tasks", nargs="+", default=["flattening", "canonicalization"],
+                        choices=("flattening", "canonicalization"))
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    parser.add_argument("--states", type=int, default=10, help="test states per category and task")
+    parser.add_argument("--test-seed", type=int, default=TEST_SEED)
+    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--actions", type=int, default=3)
+    parser.add_argument("--early-stop", action="store_true", help=f"stop an episode at NI >= {EARLY_STOP_NI}")
+    parser.add_argument("--candidates", type=int, default=500)
+    parser.add_argument("--ceiling-candidates", type=int, default=20)
+    parser.add_argument("--model", default="xpbd", choices=("xpbd", "gnn"))
+    parser.add_argument("--checkpoint", default="")
+    parser.add_argument("--dynamics-param", action="append", default=[], metavar="NAME:=VALUE")
+    parser.add_argument("--perception-param", action="append", default=[], metavar="NAME:=VALUE")
+    parser.add_argument("--resolution", type=float, default=0.018, help="sim-mesh edge length, m")
+    parser.add_argument("--move-steps", type=int, default=50, help="primitive steps from pick to place")
+    parser.add_argument("--settle-steps", type=int, default=30, help="primitive steps of settling")
+    parser.add_argument("--smoke", action="store_true",
+                        help="one Shirt flattening state, one action, Random and Oracle, small settings (CI)")
+    parser.add_argument("--worker-spec", type=Path, help=argparse.SUPPRESS)  # a worker process's episodes
+    args = parser.parse_args(argv)
+    if args.smoke:
+        args.categories, args.tasks, args.methods, args.states, args.actions = ["Shirt"], ["flattening"], \
+            ["random", "oracle"], 1, 1
+        args.candidates, args.resolution, args.move_steps, args.settle_steps = 50, 0.03, 20, 10
+    settings = EvalSettings(actions=args.actions, candidates=args.candidates, ceiling_candidates=args.ceiling_candidates,
+                            model=args.model, checkpoint=args.checkpoint, resolution=args.resolution,
+                            early_stop=args.early_stop,
+                            move_steps=args.move_steps, settle_steps=args.settle_steps,
+                            dynamics_params=parse_params(args.dynamics_param, parser, "--dynamics-param"),
+                            perception_params=parse_params(args.perception_param, parser, "--perception-param"))
+    if args.worker_spec is not None:
+        spec = json.loads(args.worker_spec.read_text())
+        run_worker(args.out, [Episode(**e) for e in spec["episodes"]], replace(settings, **spec["settings"]),
+                   progress=False)
+        return 0
+    args.out.mkdir(parents=True, exist_ok=True)
+    begin = time.monotonic()
+    make_test_states(args.out, args.categories, args.tasks, args.states, args.test_seed, args.resolution)
+    missing = missing_methods(args.methods, args.categories, args.tasks)
+    for (category, task, method), why in sorted(missing.items()):
+        print(f"medor-eval: {METHOD_LABELS[method]} on {category} {task}: missing ({why})", flush=True)
+    done = ResultsStore(args.out / "results.jsonl").done()
+    todo = [e for e in plan_episodes(args.methods, args.categories, args.tasks, args.states)
+            if e.key not in done and (e.category, e.task, e.method) not in missing]
+    print(f"medor-eval: {len(todo)} episodes to run ({len(done)} done before) with {args.workers} worker(s)",
+          flush=True)
+    if args.workers <= 1:
+        run_worker(args.out, todo, settings)
+    else:
+        run_in_workers(args, todo, settings)
+    table = write_outputs(args.out, args.actions, missing)
+    print(table)
+    print(f"medor-eval: {time.monotonic() - begin:.0f} s; results in {args.out}", flush=True)
+    return 0
+
+
+def run_in_workers(args, todo: list[Episode], settings: EvalSettings) -> None:
+    """Split the episodes by graph group over ``--workers`` processes, each on its own ROS domain."""
+    groups: dict[tuple, list[Episode]] = {}
+    for episode in todo:
+        groups.setdefault((episode.category, episode.task, episode.method), []).append(episode)
+    shares: list[list[Episode]] = [[] for _ in range(args.workers)]
+    for i, group in enumerate(sorted(groups.values(), key=len, reverse=True)):
+        min(shares, key=len).extend(group)
+    base = int(os.environ.get("ROS_DOMAIN_ID", str(1 + os.getpid() % 90)))
+    processes = []
+    for w, share in enumerate(s for s in shares if s):
+        spec = Path(tempfile.mkstemp(prefix="medor-eval-worker-", suffix=".json")[1])
+        spec.write_text(json.dumps({"episodes": [vars(e) for e in share],
+                                    "settings": {"actions": settings.actions, "candidates": settings.candidates,
+                                                 "ceiling_candidates": settings.ceiling_candidates,
+                                                 "model": settings.model, "checkpoint": settings.checkpoint,
+                                                 "resolution": settings.resolution, "early_stop": settings.early_stop,
+                                                 "move_steps": settings.move_steps,
+                                                 "settle_steps": settings.settle_steps,
+                                                 "perception_params": settings.perception_params,
+                                                 "dynamics_params": settings.dynamics_params}}))
+        env = {**os.environ, "ROS_DOMAIN_ID": str((base + 1 + w) % 100), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+        processes.append(subprocess.Popen([sys.executable, "-m", "medor_bringup.eval", "--out", str(args.out),
+                                           "--worker-spec", str(spec)], env=env))
+    failed = [p.args for p in processes if p.wait() != 0]
+    if failed:
+        raise SystemExit(f"medor-eval: {len(failed)} worker(s) failed; rerun the same command to resume")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,93 @@
+"""medor-eval: the CI smoke run, a killed run resumed without losing or repeating an episode, the same
+C_0 and C_max for every method on a state, and reproducible Random and Oracle rows."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+SMALL = ["--categories", "Shirt", "--tasks", "flattening", "--actions", "1", "--candidates", "50",
+         "--resolution", "0.03", "--move-steps", "20", "--settle-steps", "10"]
+
+
+def eval_command(out, *args: str) -> list[str]:
+    return [sys.executable, "-m", "medor_bringup.eval", "--out", str(out), *args]
+
+
+def _cmdline(pid: str) -> str:
+    try:
+        return open(f"/proc/{pid}/cmdline", "rb").read().decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def results(out) -> list[dict]:
+    path = out / "results.jsonl"
+    return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval-smoke")
+    run = subprocess.run(eval_command(out, "--smoke"), capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stdout + run.stderr
+    return out, run.stdout
+
+
+def test_the_smoke_run_writes_results_the_table_plots_and_strips(smoke):
+    out, stdout = smoke
+    rows = results(out)
+    assert sorted(r["method"] for r in rows) == ["oracle", "random"]
+    for row in rows:
+        assert row["category"] == "Shirt" and row["task"] == "flattening" and row["state"] == 0
+        assert len(row["metric"]) == len(row["ni"]) == 1 and row["c_max"] > row["c_0"] > 0
+        assert row["c_0"] / row["c_max"] < 0.7  # the paper's filter of flattening test states
+        assert {"perception_s", "finetune_s", "sampling_s", "rollouts_s", "scoring_s", "execution_s"} <= set(
+            row["timings"][0])
+        assert (out / "episodes" / f"{row['method']}-shirt-flattening-0.png").stat().st_size > 5000
+    table = (out / "table.md").read_text()
+    assert "| Shirt | Random |" in table and "| Shirt | Oracle (ground-truth mesh) |" in table
+    assert (out / "ni_shirt.png").stat().st_size > 5000
+
+
+def test_every_method_starts_from_the_same_c_0_and_c_max(smoke):
+    rows = results(smoke[0])
+    assert len({(r["c_0"], r["c_max"]) for r in rows}) == 1
+
+
+def test_random_and_oracle_rows_are_reproducible(smoke, tmp_path):
+    out = tmp_path / "again"
+    shutil.copytree(smoke[0] / "test_states", out / "test_states")
+    run = subprocess.run(eval_command(out, "--smoke"), capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stdout + run.stderr
+    first = {r["method"]: r["metric"] for r in results(smoke[0])}
+    again = {r["method"]: r["metric"] for r in results(out)}
+    assert again == first
+
+
+def test_a_killed_evaluation_resumes_without_losing_or_repeating_an_episode(smoke, tmp_path):
+    out = tmp_path / "resumed"
+    shutil.copytree(smoke[0] / "test_states", out / "test_states")
+    command = eval_command(out, *SMALL, "--methods", "random", "oracle", "--states", "1")
+    first = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline and first.poll() is None and len(results(out)) < 1:
+        time.sleep(0.2)
+    first.send_signal(signal.SIGKILL)  # its nodes get SIGTERM as it dies (processes._die_with_parent)
+    first.wait()
+    assert len(results(out)) == 1, "the kill came too late (or too early) to test a resume"
+    time.sleep(3.0)
+    left = [pid for pid in os.listdir("/proc") if pid.isdigit() and str(out) in _cmdline(pid)]
+    assert not left, f"nodes of the killed run are still running: {left}"
+    run = subprocess.run(command, capture_output=True, text=True, timeout=900)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert "1 episodes to run (1 done before)" in run.stdout
+    keys = [(r["method"], r["state"]) for r in results(out)]
+    assert sorted(keys) == [("oracle", 0), ("random", 0)]
