@@ -5,8 +5,9 @@ one with seed 1: garment seeds from 1 000 000, the training set's are below 1 00
 frame as the simulator rendered it goes through ``medor_perception.reconstruct.Reconstructor``.
 Printed and written to JSON:
 
-- canonical-coordinate error on the cloth pixels (mean L2 in the unit box), beside predicting the
-  evaluation set's mean coordinate on every pixel;
+- canonical-coordinate error on the cloth pixels (mean L2 in the unit box, against the frame's
+  labelling nearer the prediction when the model was trained with ``canonical_symmetry``), beside
+  predicting the evaluation set's mean coordinate on every pixel (scored the same way);
 - chamfer distances in mm between the reconstructed observation-space mesh and the simulator's mesh
   (both surfaces densely sampled): ground truth -> reconstruction on all ground-truth vertices and
   split into the ones the camera sees and the occluded ones, and reconstruction -> ground truth;
@@ -83,6 +84,16 @@ def template_fit(template: np.ndarray, points: np.ndarray) -> np.ndarray:
     return best
 
 
+def nearer_labelling(predicted: np.ndarray, truth: np.ndarray, symmetric: bool) -> np.ndarray:
+    """(P, 3) the frame's true coordinates in the labelling nearer the prediction (model.flip_canonical:
+    face up and face down look alike), as the model was trained and validated."""
+    if not symmetric:
+        return truth
+    turned = truth * [-1, -1, 1] + [1, 1, 0]
+    same = np.linalg.norm(predicted - truth, axis=1).mean() <= np.linalg.norm(predicted - turned, axis=1).mean()
+    return truth if same else turned
+
+
 def observed_to_visible_mm(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray, camera) -> float:
     visible = visible_vertices(camera, vertices, faces)
     return 1000 * float(cKDTree(vertices[visible]).query(points)[0].mean())
@@ -120,8 +131,9 @@ def main(argv: list[str] | None = None) -> int:
                                     canonical_image=t.canonical_image[f].astype(np.float32))
         mask = target.mask & np.isfinite(target.canonical).all(axis=-1)
         predicted = result.coordinates[mask]
-        targets.append(target.canonical[mask])
-        coordinate_errors.append(np.linalg.norm(predicted - target.canonical[mask], axis=1))
+        truth = nearer_labelling(predicted, target.canonical[mask], reconstructor.symmetric)
+        targets.append(truth)
+        coordinate_errors.append(np.linalg.norm(predicted - truth, axis=1))
         truth = t.sim_positions[f].astype(np.float64)
         visible = visible_vertices(camera, truth, t.faces)
         points = result.network_input.points.astype(np.float64)
@@ -142,7 +154,9 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(row)
     good = [r for r in rows if "error" not in r]
     mean_coordinate = np.concatenate(targets).mean(axis=0)
-    mean_errors = np.concatenate([np.linalg.norm(c - mean_coordinate, axis=1) for c in targets])
+    mean_errors = np.concatenate([np.linalg.norm(nearer_labelling(np.broadcast_to(mean_coordinate, c.shape), c,
+                                                                  reconstructor.symmetric) - mean_coordinate, axis=1)
+                                  for c in targets])
     summary = {"model": args.model, "data": args.data, "frames": len(states), "reconstructed": len(good),
                "coordinate_error": float(np.concatenate(coordinate_errors).mean()),
                "mean_coordinate_error": float(mean_errors.mean()),

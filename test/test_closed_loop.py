@@ -42,3 +42,27 @@ def test_medor_graph_passes_dynamics_parameters_through(tmp_path):
                             timeout=300)
     assert result.returncode != 0
     assert "dynamics_node exited (2)" in result.stderr and "compile: only model 'gnn'" in result.stderr
+
+
+def test_the_graph_with_perception_closes_the_loop_from_depth_frames_alone(tmp_path):
+    """Four node processes: sim_node, perception_node (the shipped Shirt model), dynamics_node and
+    planner_node, which plans on /medor/mesh: the reconstruction, not the ground truth."""
+    command = [sys.executable, "-m", "medor_bringup.graph", "--category", "Shirt", "--seed", "1_000_004",
+               "--actions", "1", "--candidates", "100", "--model", "xpbd", "--resolution", "0.03",
+               "--move-steps", "20", "--settle-steps", "10", "--timeout", "300", "--out", str(tmp_path),
+               "--perception-param", "grid_resolution:=64", "--perception-param", "finetune_iterations:=20"]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, result.stdout + result.stderr
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["perception"].endswith("perception_cpu_shirt.pt") and summary["states"] == ["succeeded"]
+    from rclpy.serialization import deserialize_message
+    from rosbags.rosbag2 import Reader
+    from medor_msgs.msg import PlannerDecision
+
+    with Reader(tmp_path / "bag") as reader:
+        decisions = [deserialize_message(bytes(raw), PlannerDecision) for connection, _, raw in reader.messages()
+                     if connection.topic == "/medor/decision"]
+        meshes = sum(1 for connection, _, _ in reader.messages() if connection.topic == "/medor/mesh")
+    assert decisions and all(d.mesh_source == "perception" and d.method == "medor" for d in decisions)
+    assert meshes >= 2  # the reconstruction of the first frame and of the frame after the action
+    assert (tmp_path / "graph.png").stat().st_size > 20_000

@@ -101,3 +101,19 @@ def test_planning_with_xpbd_unfolds_a_folded_sheet_in_prediction():
     chosen = plan(mesh, CAMERA, lambda request: predict(XpbdModel(), request), np.random.default_rng(0),
                   PlannerConfig(sampler=SamplerConfig(num_candidates=40)))
     assert chosen.reward > coverage(mesh.positions) * 1.1
+
+
+def test_the_area_reward_matches_the_metric_and_counts_only_the_workspace():
+    from medor_core.metrics import projected_area
+    from medor_planner.rewards import batched_projected_area
+
+    sheet = flat_sheet(9, 0.2)
+    rng = np.random.default_rng(0)
+    meshes = np.stack([sheet.positions + rng.normal(0, 0.003, sheet.positions.shape) for _ in range(5)])
+    folded_sheet = folded(sheet)
+    meshes = np.concatenate([meshes, folded_sheet[None], (sheet.positions + [0.2, 0.0, 0.0])[None]])
+    areas = batched_projected_area(meshes, sheet.faces, half_extent=0.265)
+    exact = [projected_area(m, sheet.faces, half_extent=0.265) for m in meshes]
+    np.testing.assert_allclose(areas, exact, rtol=0.02)
+    assert areas[5] == pytest.approx(areas[0] / 2, rel=0.05)  # folded in half: half the area
+    assert areas[6] == pytest.approx(0.2 * (0.265 - 0.1), rel=0.03)  # beyond the workspace edge: not counted

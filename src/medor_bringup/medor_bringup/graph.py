@@ -8,9 +8,9 @@ given, perception_node; takes the first frame as the initial state, then starts 
 /medor/mesh (MEDOR: the reconstruction from the depth frames) or on the ground-truth
 /sim/cloth_state (oracle perception). It follows /medor/decision: after each finished decision it
 takes the frame the pick-and-place result named and prints the coverage and the flattening
-NI = (C_t - C_0) / (C_max - C_0). Coverage here is the table area the cloth hides from the camera
-(cloth pixels of the depth frame times their footprint), independent of the mesh's resolution;
-C_max is that of the same garment's flattened pose, computed here as the simulator does. Writes
+NI = (C_t - C_0) / (C_max - C_0). Coverage is the evaluation's (``medor_core.metrics.projected_area``
+of the simulator's full mesh, /sim/cloth_state_full: the table area its triangles cover seen from
+above); C_max is that of the same garment's flattened pose, computed here as the simulator does. Writes
 a PNG strip of the depth frames with each chosen action (and, with perception, the reconstructed
 planning mesh of each frame below it) and ``summary.json``, then stops every process. A node that dies, or a step that times out, stops the graph with its output shown.
 
@@ -28,7 +28,6 @@ import tempfile
 import time
 from pathlib import Path
 
-from medor_core.workspace import CAMERA_HEIGHT_M
 from medor_bringup.processes import NodeProcess, start_node, start_program, stop_nodes
 
 #: Topics the graph records, with their types: the recorder subscribes to them before any node starts
@@ -38,6 +37,7 @@ RECORDED_TOPICS = {
     "/camera/depth/camera_info": "sensor_msgs/msg/CameraInfo",
     "/camera/depth/camera_pose": "geometry_msgs/msg/TransformStamped",
     "/sim/cloth_state": "medor_msgs/msg/ClothMesh",
+    "/sim/cloth_state_full": "medor_msgs/msg/ClothMesh",
     "/medor/mesh": "medor_msgs/msg/ClothMesh",
     "/medor/mesh_raw": "medor_msgs/msg/ClothMesh",
     "/medor/decision": "medor_msgs/msg/PlannerDecision",
@@ -47,9 +47,7 @@ RECORDED_TOPICS = {
 
 def flat_coverage(category: str, seed: int, resolution: float) -> float:
     """C_max: the covered area seen by the camera of the garment's flattened pose (episodes)."""
-    from medor_core.camera import PinholeCamera
-    from medor_core.metrics import depth_coverage
-    from medor_core.raycast import render
+    from medor_core.metrics import projected_area
     from medor_sim_bridge.episodes import EpisodeParams, flattened_pose
     from medor_sim_bridge.garments import make_garment
     from medor_sim_bridge.world import WorldConfig, make_world
@@ -59,8 +57,7 @@ def flat_coverage(category: str, seed: int, resolution: float) -> float:
     world.load(garment)
     flat = flattened_pose(world, garment, EpisodeParams())
     world.close()
-    camera = PinholeCamera.top_down()
-    return depth_coverage(render(camera, flat, garment.faces).depth, camera.intrinsics, CAMERA_HEIGHT_M)
+    return projected_area(flat, garment.faces)
 
 
 def parse_node_params(items: list[str], parser: argparse.ArgumentParser, flag: str) -> dict:
@@ -112,14 +109,21 @@ def main(argv: list[str] | None = None) -> int:
 
     from medor_core import codecs
     from medor_core.depth_strip import write_depth_strip
-    from medor_core.metrics import depth_coverage, normalized_improvement_flattening
+    from medor_core.metrics import normalized_improvement_flattening, projected_area
     from medor_core.qos import DEPTH_IMAGE_QOS, EVENT_QOS, LATCHED_STATE_QOS
-    from medor_core.topics import CAMERA_INFO_TOPIC, CLOTH_STATE_TOPIC, DECISION_TOPIC, DEPTH_IMAGE_TOPIC, MESH_TOPIC
+    from medor_core.topics import (
+        CAMERA_INFO_TOPIC,
+        CLOTH_FULL_TOPIC,
+        CLOTH_STATE_TOPIC,
+        DECISION_TOPIC,
+        DEPTH_IMAGE_TOPIC,
+        MESH_TOPIC,
+    )
     from medor_core.types import CATEGORIES
     from medor_perception.perception_node import configured_checkpoint
 
-    def coverage(frame) -> float:
-        return depth_coverage(frame.depth, frame.intrinsics, CAMERA_HEIGHT_M)
+    def coverage(full) -> float:
+        return projected_area(full.positions, full.faces)
 
     model = None if args.oracle or args.category not in CATEGORIES else configured_checkpoint(args.category)
     perception = model is not None
@@ -163,7 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     node.create_subscription(ClothMeshMsg, MESH_TOPIC,
                              lambda msg: reconstructions.__setitem__(codecs.stamp_from_msg(msg.header.stamp), msg),
                              LATCHED_STATE_QOS)
-    node.create_subscription(ClothMeshMsg, CLOTH_STATE_TOPIC, meshes.append, LATCHED_STATE_QOS)
+    node.create_subscription(ClothMeshMsg, CLOTH_FULL_TOPIC, meshes.append, LATCHED_STATE_QOS)
     node.create_subscription(Image, DEPTH_IMAGE_TOPIC, images.append, DEPTH_IMAGE_QOS)
     node.create_subscription(CameraInfo, CAMERA_INFO_TOPIC, infos.append, LATCHED_STATE_QOS)
     node.create_subscription(PlannerDecisionMsg, DECISION_TOPIC,
@@ -180,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
             executor.spin_once(timeout_sec=0.1)
 
     def observation_at(stamp_ns: int):
-        """The newest frame stamped at or after ``stamp_ns``: mesh and depth image."""
+        """The newest frame stamped at or after ``stamp_ns``: the full ground-truth mesh and the depth image."""
         wait_for(lambda: meshes and images and infos and codecs.stamp_from_msg(meshes[-1].header.stamp) >= stamp_ns
                  and codecs.stamp_from_msg(images[-1].header.stamp) >= stamp_ns, "a fresh frame")
         return codecs.cloth_mesh_from_msg(meshes[-1]), codecs.depth_from_image_msg(images[-1], infos[-1])
@@ -201,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
         nodes.append(start_node("planner_node", {"mesh_topic": MESH_TOPIC if perception else CLOTH_STATE_TOPIC,
                                                  "num_candidates": args.candidates, "max_actions": args.actions,
                                                  "method": "medor" if perception else "oracle"}, log_dir))
-        coverage_0 = coverage(frame)
+        coverage_0 = coverage(mesh)
         coverages, states, timings = [], [], []
         frames, titles, actions = [frame], [f"start: C {coverage_0:.4f} m², C_max {coverage_max:.4f}"], []
         seen = []  # the reconstruction of each frame the planner planned on
@@ -210,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
             wait_for(lambda: len(finished()) > k, f"the end of action {k + 1}")
             decision = finished()[k]
             mesh, frame = observation_at(decision.first_frame_stamp_ns or decision.stamp_ns + 1)
-            value = coverage(frame)
+            value = coverage(mesh)
             coverages.append(value)
             states.append(decision.state.name.lower())
             timings.append({"sampling_s": decision.sampling_s, "rollouts_s": decision.rollouts_s,

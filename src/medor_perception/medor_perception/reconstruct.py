@@ -104,6 +104,7 @@ class Reconstructor:
             self.category = normalisers["category"]
             self.box_low = np.asarray(normalisers["box_low"], np.float64)
             self.box_size = np.asarray(normalisers["box_size"], np.float64)
+            self.symmetric = bool(normalisers.get("canonical_symmetry", False))
         except (KeyError, TypeError, ValueError) as error:
             raise ValueError(f"{checkpoint}: field 'normalisers' is missing or invalid ({error}): not a model.pt of "
                              "medor-train-perception") from None

@@ -20,7 +20,7 @@ from medor_core.canonical import lying_pose, symmetry_yaws
 from medor_core.metrics import COVERAGE_RADIUS_M
 from medor_core.types import ClothMesh, InvalidDataError, PickPlaceAction, RolloutRequest, RolloutResult
 from medor_core.workspace import WORKSPACE_HALF_EXTENT_M
-from medor_planner.rewards import batched_coverage, canonicalization_reward
+from medor_planner.rewards import batched_coverage, batched_projected_area, canonicalization_reward
 from medor_planner.sampler import Candidates, SamplerConfig, sample_actions
 
 GOAL_HEIGHT_M = 0.003  # pressed-flat goal vertices rest this high (half the cloth thickness)
@@ -32,6 +32,9 @@ class PlannerConfig:
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
     coverage_radius: float = COVERAGE_RADIUS_M
     workspace_half_extent: float = WORKSPACE_HALF_EXTENT_M  # flattening counts coverage inside it only
+    # flattening reward: "discs" (paper: each vertex a disc of coverage_radius) or "area" (the area the
+    # predicted mesh's triangles cover, the evaluation's own metric)
+    flattening_reward: str = "discs"
 
 
 @dataclass(frozen=True, eq=False)
@@ -57,6 +60,8 @@ def canonical_goals(mesh: ClothMesh) -> np.ndarray:
 def score(final_positions: np.ndarray, task: str, mesh: ClothMesh, config: PlannerConfig) -> np.ndarray:
     """(K,) rewards of (K, N, 3) predicted final meshes."""
     if task == "flattening":
+        if config.flattening_reward == "area" and mesh.num_faces:
+            return batched_projected_area(final_positions, mesh.faces, config.workspace_half_extent)
         return batched_coverage(final_positions, config.coverage_radius, half_extent=config.workspace_half_extent)
     if task == "canonicalization":
         return canonicalization_reward(final_positions, canonical_goals(mesh))

@@ -72,6 +72,8 @@ PARAMETERS = [
     ParameterSpec("num_candidates", 500, "sampled actions per decision (paper: 500), plus a no-op", low=1, high=4096,
                   read_only=False),
     ParameterSpec("seed", 0, "seed of the action sampler", low=0, high=2**32 - 1),
+    ParameterSpec("flattening_reward", "discs", "flattening reward: discs (paper: a disc per vertex) or area (the "
+                  "area of the predicted mesh's triangles, the evaluation's metric)", choices=("discs", "area")),
     ParameterSpec("include_noop", True, "add the no-op to the candidates (the paper does; Random does not)"),
     ParameterSpec("rollouts_service", PREDICT_ROLLOUTS_SERVICE,
                   "the dynamics service: /medor/predict_rollouts, or /sim/predict_rollouts (the simulator: a ceiling)"),
@@ -142,7 +144,8 @@ class PlannerNode(Node):
     @staticmethod
     def loop_config(values: dict) -> LoopConfig:
         planner = PlannerConfig(task=values["task"], sampler=SamplerConfig(num_candidates=values["num_candidates"],
-                                                                           include_noop=values["include_noop"]))
+                                                                           include_noop=values["include_noop"]),
+                                flattening_reward=values["flattening_reward"])
         limits = MeshLimits(max_vertices=values["max_vertices"], max_abs_coordinate=values["max_abs_coordinate"])
         return LoopConfig(planner=planner, limits=limits, rollouts_timeout_s=values["rollouts_timeout_s"],
                           goal_timeout_s=values["goal_timeout_s"], retry_delay_s=values["retry_delay_s"],

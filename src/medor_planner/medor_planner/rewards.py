@@ -60,3 +60,51 @@ def canonicalization_reward(positions: np.ndarray, goals: np.ndarray) -> np.ndar
     """(K,) minus min over the (G, N, 3) goals of the mean vertex distance of each (K, N, 3) mesh."""
     distance = np.linalg.norm(np.asarray(positions)[:, None] - np.asarray(goals)[None], axis=-1).mean(axis=-1)
     return -distance.min(axis=1)
+
+
+def batched_projected_area(positions: np.ndarray, faces: np.ndarray, half_extent: float, cell: float = 0.005,
+                           chunk: int = 64, max_span_cells: int = 48) -> np.ndarray:
+    """(K,) float64 table area in m^2 that each of the (K, N, 3) predicted meshes covers seen from
+    above (the union of its projected (F, 3) triangles, layers counted once), inside the square
+    |x|, |y| <= ``half_extent`` (the workspace: cloth beyond it leaves the camera's view and the
+    gripper's reach). The metric's definition (``medor_core.metrics.projected_area``) rasterised for
+    all K at once in torch on cells of ``cell`` metres: each triangle's cell centres are tested
+    against its three edges on a square stencil of its bounding cells, triangles grouped by the
+    stencil they need (most of a 2.5 cm mesh's fit 8 x 8 cells of 5 mm); a triangle wider than
+    ``max_span_cells`` (a torn prediction) is rasterised over its first ``max_span_cells`` only."""
+    positions = np.asarray(positions)
+    faces = torch.as_tensor(np.asarray(faces, dtype=np.int64))
+    size = int(np.ceil(2 * half_extent / cell))
+    areas = []
+    for start in range(0, len(positions), chunk):
+        xy = torch.as_tensor(positions[start:start + chunk, :, :2], dtype=torch.float32)
+        k = xy.shape[0]
+        corners = ((xy[:, faces] + half_extent) / cell).reshape(-1, 3, 2)  # (k F, 3, 2) cells from the corner
+        owner = torch.arange(k).repeat_interleave(len(faces))
+        low = torch.floor(corners.min(dim=1).values - 0.5).clamp(0, size - 1).long()  # cells whose centre
+        high = torch.ceil(corners.max(dim=1).values - 0.5).clamp(0, size - 1).long()  # can lie inside
+        a, b, c = corners[:, 0], corners[:, 1], corners[:, 2]
+        twice = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+        span = (high - low).max(dim=1).values + 1
+        covered = torch.zeros(k * size * size, dtype=torch.bool)
+        smaller = 0
+        for stencil in (4, 8, 16, max_span_cells):
+            chosen = torch.nonzero((span > smaller) & ((span <= stencil) | (stencil == max_span_cells))
+                                   & (twice.abs() > 1e-9)).flatten()
+            smaller = stencil
+            if len(chosen) == 0:
+                continue
+            steps = torch.arange(stencil)
+            i = low[chosen, 0, None, None] + steps[:, None]  # (T, stencil, 1)
+            j = low[chosen, 1, None, None] + steps[None, :]  # (T, 1, stencil)
+            inside = (i <= high[chosen, 0, None, None]) & (j <= high[chosen, 1, None, None])
+            sign = torch.sign(twice[chosen])[:, None, None]
+            x, y = i + 0.5, j + 0.5
+            pa, pb, pc = a[chosen], b[chosen], c[chosen]
+            for p, q in ((pa, pb), (pb, pc), (pc, pa)):
+                inside &= sign * ((q[:, 0] - p[:, 0])[:, None, None] * (y - p[:, 1, None, None])
+                                  - (q[:, 1] - p[:, 1])[:, None, None] * (x - p[:, 0, None, None])) >= 0
+            flat = (owner[chosen, None, None] * size + i) * size + j
+            covered[flat.expand_as(inside)[inside]] = True
+        areas.append(covered.view(k, -1).sum(dim=1).double() * cell * cell)
+    return torch.cat(areas).numpy() if areas else np.zeros(0)
