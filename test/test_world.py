@@ -78,6 +78,16 @@ def test_positions_keep_the_garment_vertex_order(settled):
     np.testing.assert_allclose(world.positions(), target, atol=1e-6)
 
 
+def test_a_pick_above_or_beside_the_cloth_grasps_the_top_layer_under_it(settled):
+    _, world = settled
+    positions = world.positions()
+    vertex = int(np.argmax(positions[:, 0]))
+    above = positions[vertex] + [0.003, 0.0, 0.03]  # 3 cm over the cloth: out of the picker's reach
+    nearest, _ = world.vertices_to_grab(above, PrimitiveParams())
+    under = np.linalg.norm(positions[:, :2] - above[:2], axis=1) <= 0.01625
+    assert under[nearest] and positions[nearest, 2] == positions[under, 2].max()  # the top layer under it
+
+
 def test_picking_thin_air_is_refused(settled):
     _, world = settled
     with pytest.raises(NothingToGrabError):

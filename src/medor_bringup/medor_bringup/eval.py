@@ -77,6 +77,7 @@ class EvalSettings:
     timeout_s: float = 900.0
     perception_params: dict = field(default_factory=dict)
     dynamics_params: dict = field(default_factory=dict)
+    planner_params: dict = field(default_factory=dict)
 
 
 def test_state_file(out: Path, category: str, task: str) -> Path:
@@ -217,6 +218,7 @@ class Graph:
         params = {"mesh_topic": self.mesh_topic, "task": self.task, "seed": seed, "max_actions": settings.actions,
                   "method": self.method, "num_candidates": settings.candidates, "goal_timeout_s": settings.timeout_s,
                   "rollouts_timeout_s": settings.timeout_s}
+        params.update(settings.planner_params)
         if self.method == "random":
             params.update(num_candidates=1, include_noop=False)
         if self.method == "ceiling":
@@ -390,6 +392,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoint", default="")
     parser.add_argument("--dynamics-param", action="append", default=[], metavar="NAME:=VALUE")
     parser.add_argument("--perception-param", action="append", default=[], metavar="NAME:=VALUE")
+    parser.add_argument("--planner-param", action="append", default=[], metavar="NAME:=VALUE",
+                        help="a planner_node parameter for every method, e.g. flattening_reward:=area")
     parser.add_argument("--resolution", type=float, default=0.018, help="sim-mesh edge length, m")
     parser.add_argument("--move-steps", type=int, default=50, help="primitive steps from pick to place")
     parser.add_argument("--settle-steps", type=int, default=30, help="primitive steps of settling")
@@ -406,7 +410,8 @@ def main(argv: list[str] | None = None) -> int:
                             early_stop=args.early_stop,
                             move_steps=args.move_steps, settle_steps=args.settle_steps,
                             dynamics_params=parse_params(args.dynamics_param, parser, "--dynamics-param"),
-                            perception_params=parse_params(args.perception_param, parser, "--perception-param"))
+                            perception_params=parse_params(args.perception_param, parser, "--perception-param"),
+                            planner_params=parse_params(args.planner_param, parser, "--planner-param"))
     if args.worker_spec is not None:
         spec = json.loads(args.worker_spec.read_text())
         run_worker(args.out, [Episode(**e) for e in spec["episodes"]], replace(settings, **spec["settings"]),
@@ -453,7 +458,8 @@ def run_in_workers(args, todo: list[Episode], settings: EvalSettings) -> None:
                                                  "move_steps": settings.move_steps,
                                                  "settle_steps": settings.settle_steps,
                                                  "perception_params": settings.perception_params,
-                                                 "dynamics_params": settings.dynamics_params}}))
+                                                 "dynamics_params": settings.dynamics_params,
+                                                 "planner_params": settings.planner_params}}))
         env = {**os.environ, "ROS_DOMAIN_ID": str((base + 1 + w) % 100), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
         processes.append(subprocess.Popen([sys.executable, "-m", "medor_bringup.eval", "--out", str(args.out),
                                            "--worker-spec", str(spec)], env=env))

@@ -49,6 +49,10 @@ class ReconstructionConfig:
     finetune_voxel_m: float = 0.01  # the mesh fine-tuned (reference code: 0.005 m)
     max_observed_points: int = 4000  # the point cloud fine-tuning fits, subsampled
     min_height_m: float = DEFAULT_MIN_HEIGHT_M
+    # a planning vertex is visible when nothing of the mesh hides it AND the camera saw cloth within
+    # this distance of it along its ray (the picks are chosen among visible vertices: a vertex of the
+    # reconstruction over bare table, where the camera saw no cloth, is no place to grasp)
+    visible_tolerance_m: float = 0.015
     ransac: bool = False
     seed: int = 0
 
@@ -91,6 +95,22 @@ def cluster_mean(values: np.ndarray, cluster: np.ndarray) -> np.ndarray:
     """(C, D) mean of (V, D) ``values`` per cluster."""
     count = np.bincount(cluster).astype(np.float64)
     return np.stack([np.bincount(cluster, values[:, d]) / count for d in range(values.shape[1])], axis=1)
+
+
+def observed(points: np.ndarray, camera: PinholeCamera, frame: DepthFrame, network_input: NetworkInput,
+             tolerance: float) -> np.ndarray:
+    """(V,) bool: the camera saw cloth at each point's pixel, at a depth within ``tolerance`` of the point's."""
+    k = camera.intrinsics
+    cloth = np.zeros((k.height, k.width), dtype=bool)
+    cloth[network_input.point_pixels[:, 0], network_input.point_pixels[:, 1]] = True
+    pixels, depth = camera.project(points)
+    with np.errstate(invalid="ignore"):
+        col, row = np.rint(pixels[:, 0]), np.rint(pixels[:, 1])
+        inside = (depth > 0) & (col >= 0) & (col < k.width) & (row >= 0) & (row < k.height)
+    seen = np.zeros(len(points), dtype=bool)
+    r, c = row[inside].astype(int), col[inside].astype(int)
+    seen[inside] = cloth[r, c] & (np.abs(frame.depth[r, c] - depth[inside]) <= tolerance)
+    return seen
 
 
 class Reconstructor:
@@ -153,7 +173,8 @@ class Reconstructor:
         seconds["extraction"] = time.perf_counter() - begin
 
         stamp = frame.stamp_ns if stamp_ns is None else stamp_ns
-        raw = self.planning_mesh(positions, rest, canonical, extracted.faces, camera, "perception_raw", stamp)
+        raw = self.planning_mesh(positions, rest, canonical, extracted.faces, camera, "perception_raw", stamp, frame,
+                                 network_input)
 
         begin = time.perf_counter()
         cluster, faces = cluster_vertices(rest, extracted.faces, config.finetune_voxel_m)
@@ -165,7 +186,8 @@ class Reconstructor:
                           lambda vertices: visible_vertices(camera, vertices, faces), config.finetune)
         moved = positions + (np.asarray(result.vertices, np.float64) - fine_positions)[cluster]
         seconds["finetune"] = time.perf_counter() - begin
-        tuned = self.planning_mesh(moved, rest, canonical, extracted.faces, camera, "perception", stamp)
+        tuned = self.planning_mesh(moved, rest, canonical, extracted.faces, camera, "perception", stamp, frame,
+                                   network_input)
         full_raw = ClothMesh(positions=positions, faces=extracted.faces, canonical_coords=np.clip(canonical, 0, 1),
                              rest_positions=rest, category=self.category, source="perception_raw", stamp_ns=stamp)
         full = replace(full_raw, positions=moved, source="perception")
@@ -186,10 +208,12 @@ class Reconstructor:
         return points.astype(np.float32), canonical.astype(np.float32)
 
     def planning_mesh(self, positions: np.ndarray, rest: np.ndarray, canonical: np.ndarray, faces: np.ndarray,
-                      camera: PinholeCamera, source: str, stamp_ns: int) -> ClothMesh:
+                      camera: PinholeCamera, source: str, stamp_ns: int, frame: DepthFrame,
+                      network_input: NetworkInput) -> ClothMesh:
         cluster, planning_faces = cluster_vertices(rest, faces, PLANNING_VOXEL_M)
         planning_positions = cluster_mean(positions, cluster)
-        visibility = visible_vertices(camera, planning_positions, planning_faces)
+        visibility = visible_vertices(camera, planning_positions, planning_faces) & observed(
+            planning_positions, camera, frame, network_input, self.config.visible_tolerance_m)
         return ClothMesh(positions=planning_positions, faces=planning_faces,
                          canonical_coords=np.clip(cluster_mean(canonical, cluster), 0.0, 1.0),
                          rest_positions=cluster_mean(rest, cluster), visibility=visibility, category=self.category,

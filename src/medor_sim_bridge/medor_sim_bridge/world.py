@@ -210,14 +210,22 @@ class ClothWorld(abc.ABC):
 
     def vertices_to_grab(self, pick: np.ndarray, params: PrimitiveParams) -> tuple[int, np.ndarray]:
         """Nearest vertex to ``pick`` (within reach) and the vertices within the picker radius of it
-        that are joined to it through mesh edges inside that radius (its own layer, not those under it)."""
+        that are joined to it through mesh edges inside that radius (its own layer, not those under it).
+
+        When no vertex is within reach of the point itself, the gripper comes down vertically at the
+        pick's (x, y) and closes on the highest vertex within reach of that vertical line (the top
+        layer it meets): a pick a reconstruction put a little above or below the cloth still grasps
+        it, as a top-down gripper does; picks at a vertex (the oracle's, the data's) are unchanged."""
         positions = self.positions()
         distance = np.linalg.norm(positions - pick, axis=1)
         nearest = int(np.argmin(distance))
         reach = params.picker_radius + params.pick_threshold
         if distance[nearest] > reach:
-            raise NothingToGrabError(f"no cloth within {reach:.4f} m of the pick point "
-                                     f"(nearest vertex {distance[nearest]:.4f} m away)")
+            below = np.flatnonzero(np.linalg.norm(positions[:, :2] - pick[:2], axis=1) <= reach)
+            if not len(below):
+                raise NothingToGrabError(f"no cloth within {reach:.4f} m of the pick point or under it "
+                                         f"(nearest vertex {distance[nearest]:.4f} m away)")
+            nearest = int(below[np.argmax(positions[below, 2])])
         around = np.flatnonzero(np.linalg.norm(positions - positions[nearest], axis=1) <= params.picker_radius)
         inside = np.zeros(len(positions), bool)
         inside[around] = True
