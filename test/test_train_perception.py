@@ -76,6 +76,13 @@ def test_a_tiny_training_run_lowers_both_losses_and_resumes_after_a_kill(dataset
     assert again.communicate(timeout=120)[0] is not None and again.returncode == 0
     assert len(json.loads((tmp_path / "metrics.json").read_text())["epochs"]) == 12
 
+    # a finished run asked for more stage-2 epochs goes on with stage 2 alone (how Trousers got 90)
+    longer = run(dataset, tmp_path, 6, 8)
+    output = longer.communicate(timeout=300)[0]
+    assert longer.returncode == 0, output
+    history = json.loads((tmp_path / "metrics.json").read_text())["epochs"]
+    assert [(h["stage"], h["epoch"]) for h in history[12:]] == [("completion", 7), ("completion", 8)]
+
 
 def test_a_bad_dataset_is_refused_with_the_reason(dataset, tmp_path):
     from medor_perception.train import main

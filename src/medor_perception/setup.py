@@ -12,6 +12,7 @@ setup(
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),
         ("share/" + PACKAGE + "/config", ["config/perception.yaml"]),
+        ("share/" + PACKAGE + "/models", ["models/perception_cpu_shirt.pt", "models/perception_cpu_trousers.pt"]),
     ],
     install_requires=["setuptools"],
     zip_safe=True,

@@ -230,6 +230,10 @@ def train(data: str | Path, out: str | Path, config: TrainConfig, frame_config: 
         baseline = torch.as_tensor(state["baseline"])
     else:
         baseline = mean_coordinate(train_frames)
+    epochs = (config.stage1_epochs, config.stage2_epochs)
+    # resume at the first stage with fewer epochs than asked for (a finished run asked for more goes on)
+    stage_index = next((i for i, stage in enumerate(STAGES) if sum(h["stage"] == stage for h in history) < epochs[i]),
+                       len(STAGES))
     if stage_index >= len(STAGES):  # a finished run: nothing more to do
         if distributed:
             torch.distributed.destroy_process_group()
@@ -238,13 +242,12 @@ def train(data: str | Path, out: str | Path, config: TrainConfig, frame_config: 
         for tensor in model.state_dict().values():
             torch.distributed.broadcast(tensor, 0)
     val_loader = _loader(val_frames, list(range(len(val_frames))), config.batch_size, 0)
-    epochs = (config.stage1_epochs, config.stage2_epochs)
     for stage_index in range(stage_index, len(STAGES)):
         stage = STAGES[stage_index]
         done = sum(1 for h in history if h["stage"] == stage)
         parameters = model.set_stage(stage_index + 1)  # the rest frozen
         optimizer = torch.optim.Adam(parameters, lr=config.learning_rate)
-        if optimizer_state is not None and done:
+        if optimizer_state is not None and done and history[-1]["stage"] == stage:  # the state of this stage
             optimizer.load_state_dict(optimizer_state)
         optimizer_state = None
         for epoch in range(done, epochs[stage_index]):
