@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     from medor_msgs.action import PickPlace
     from medor_msgs.msg import ClothMesh as ClothMeshMsg
     from medor_msgs.srv import ResetEpisode
-    from rclpy.action import ActionClient
+    from medor_core.action_client import RaceFreeActionClient
     from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import CameraInfo, Image
 
@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     node.create_subscription(Image, topics.DEPTH_IMAGE_TOPIC, images.append, qos.DEPTH_IMAGE_QOS)
     node.create_subscription(CameraInfo, topics.CAMERA_INFO_TOPIC, infos.append, qos.LATCHED_STATE_QOS)
     node.create_subscription(ClothMeshMsg, topics.CLOTH_STATE_TOPIC, meshes.append, qos.LATCHED_STATE_QOS)
-    gripper = ActionClient(node, PickPlace, topics.PICK_PLACE_ACTION)
+    gripper = RaceFreeActionClient(node, PickPlace, topics.PICK_PLACE_ACTION)
     rng = np.random.default_rng(args.seed)
     try:
         reset = node.create_client(ResetEpisode, topics.RESET_SERVICE)

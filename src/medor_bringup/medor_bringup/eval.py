@@ -54,7 +54,7 @@ from medor_bringup.evaluation import (
     plot_ni,
     table_markdown,
 )
-from medor_bringup.processes import NodeProcess, start_node, stop_nodes
+from medor_bringup.processes import NodeProcess, parse_node_params, start_node, stop_nodes
 
 #: Garment seeds of the test states: seed * 100 000 + index (episodes.generate_test_state).
 TEST_SEED = 20
@@ -364,16 +364,6 @@ def write_outputs(out: Path, actions: int, missing: dict) -> str:
     return table
 
 
-def parse_params(items: list[str], parser, flag: str) -> dict:
-    params = {}
-    for item in items:
-        name, separator, value = item.partition(":=")
-        if not separator or not name:
-            parser.error(f"{flag} {item!r}: expected NAME:=VALUE")
-        params[name] = value
-    return params
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("runs") / "eval")
@@ -409,9 +399,9 @@ def main(argv: list[str] | None = None) -> int:
                             model=args.model, checkpoint=args.checkpoint, resolution=args.resolution,
                             early_stop=args.early_stop,
                             move_steps=args.move_steps, settle_steps=args.settle_steps,
-                            dynamics_params=parse_params(args.dynamics_param, parser, "--dynamics-param"),
-                            perception_params=parse_params(args.perception_param, parser, "--perception-param"),
-                            planner_params=parse_params(args.planner_param, parser, "--planner-param"))
+                            dynamics_params=parse_node_params(args.dynamics_param, parser, "--dynamics-param"),
+                            perception_params=parse_node_params(args.perception_param, parser, "--perception-param"),
+                            planner_params=parse_node_params(args.planner_param, parser, "--planner-param"))
     if args.worker_spec is not None:
         spec = json.loads(args.worker_spec.read_text())
         run_worker(args.out, [Episode(**e) for e in spec["episodes"]], replace(settings, **spec["settings"]),

@@ -28,7 +28,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from medor_bringup.processes import NodeProcess, start_node, start_program, stop_nodes
+from medor_bringup.processes import NodeProcess, parse_node_params, start_node, start_program, stop_nodes
 
 #: Topics the graph records, with their types: the recorder subscribes to them before any node starts
 #: (with the graph's own QoS, medor_core.qos), so it misses nothing.
@@ -58,16 +58,6 @@ def flat_coverage(category: str, seed: int, resolution: float) -> float:
     flat = flattened_pose(world, garment, EpisodeParams())
     world.close()
     return projected_area(flat, garment.faces)
-
-
-def parse_node_params(items: list[str], parser: argparse.ArgumentParser, flag: str) -> dict:
-    params = {}
-    for item in items:
-        name, separator, value = item.partition(":=")
-        if not separator or not name:
-            parser.error(f"{flag} {item!r}: expected NAME:=VALUE")
-        params[name] = value
-    return params
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -92,3 +92,14 @@ def stop_nodes(nodes: list[NodeProcess], grace_s: float = 15.0) -> None:
         except subprocess.TimeoutExpired:
             node.process.kill()
             node.process.wait()
+
+
+def parse_node_params(items: list[str], parser, flag: str) -> dict:
+    """``NAME:=VALUE`` items of a runner's ``--*-param`` flag as node parameter overrides (strings)."""
+    params = {}
+    for item in items:
+        name, separator, value = item.partition(":=")
+        if not separator or not name:
+            parser.error(f"{flag} {item!r}: expected NAME:=VALUE")
+        params[name] = value
+    return params

@@ -28,13 +28,13 @@ from medor_msgs.action import PickPlace
 from medor_msgs.msg import ClothMesh as ClothMeshMsg
 from medor_msgs.msg import PlannerDecision as PlannerDecisionMsg
 from medor_msgs.srv import PredictRollouts
-from rclpy.action import ActionClient
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo
 from visualization_msgs.msg import Marker, MarkerArray
 
 from medor_core import codecs
+from medor_core.action_client import RaceFreeActionClient
 from medor_core.camera import CameraPairing
 from medor_core.heartbeat import PeerWatch
 from medor_core.node_main import run_node
@@ -130,7 +130,7 @@ class PlannerNode(Node):
         self.marker_pub = self.create_publisher(MarkerArray, MARKERS_TOPIC, LATCHED_STATE_QOS)
         self.dynamics = None if self.predict_locally else self.create_client(
             PredictRollouts, values["rollouts_service"], callback_group=MutuallyExclusiveCallbackGroup())
-        self.executor_client = None if values["dry_run"] else ActionClient(
+        self.executor_client = None if values["dry_run"] else RaceFreeActionClient(
             self, PickPlace, PICK_PLACE_ACTION, callback_group=MutuallyExclusiveCallbackGroup(),
             goal_service_qos_profile=GOAL_SERVICE_QOS, cancel_service_qos_profile=GOAL_SERVICE_QOS)
         self.dynamics_watch = PeerWatch(self, DYNAMICS_HEARTBEAT_TOPIC, callback_group=group)
