@@ -12,9 +12,12 @@ import pytest
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
-# One DDS domain per test run (0..101 are valid with the default port mapping; leave 0 to
-# people's own graphs) and discovery only on this machine, so parallel runs never see each other.
-os.environ["ROS_DOMAIN_ID"] = str(1 + os.getpid() % 100)
+# One DDS domain per test run, claimed with a lock file so that no other test run or medor-eval on
+# this machine holds it (medor_core.domain; 0 is left to people's own graphs), and discovery only on
+# this machine, so parallel runs never see each other.
+from medor_core.domain import claim_domain  # noqa: E402
+
+os.environ["ROS_DOMAIN_ID"] = str(claim_domain(1 + os.getpid() % 100))
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 

@@ -55,6 +55,7 @@ from medor_bringup.evaluation import (
     table_markdown,
 )
 from medor_bringup.processes import NodeProcess, parse_node_params, start_node, stop_nodes
+from medor_core.domain import claim_domain
 
 #: Garment seeds of the test states: seed * 100 000 + index (episodes.generate_test_state).
 TEST_SEED = 20
@@ -419,6 +420,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"medor-eval: {len(todo)} episodes to run ({len(done)} done before) with {args.workers} worker(s)",
           flush=True)
     if args.workers <= 1:
+        os.environ["ROS_DOMAIN_ID"] = str(claim_domain(preferred_domain()))  # the nodes inherit it
+        print(f"medor-eval: ROS domain {os.environ['ROS_DOMAIN_ID']}", flush=True)
         run_worker(args.out, todo, settings)
     else:
         run_in_workers(args, todo, settings)
@@ -426,6 +429,11 @@ def main(argv: list[str] | None = None) -> int:
     print(table)
     print(f"medor-eval: {time.monotonic() - begin:.0f} s; results in {args.out}", flush=True)
     return 0
+
+
+def preferred_domain() -> int:
+    """Where the search for a free ROS domain starts: ``ROS_DOMAIN_ID`` when set, else by process id."""
+    return int(os.environ.get("ROS_DOMAIN_ID") or 1 + os.getpid() % 100)
 
 
 def run_in_workers(args, todo: list[Episode], settings: EvalSettings) -> None:
@@ -436,7 +444,6 @@ def run_in_workers(args, todo: list[Episode], settings: EvalSettings) -> None:
     shares: list[list[Episode]] = [[] for _ in range(args.workers)]
     for i, group in enumerate(sorted(groups.values(), key=len, reverse=True)):
         min(shares, key=len).extend(group)
-    base = int(os.environ.get("ROS_DOMAIN_ID", str(1 + os.getpid() % 90)))
     processes = []
     for w, share in enumerate(s for s in shares if s):
         spec = Path(tempfile.mkstemp(prefix="medor-eval-worker-", suffix=".json")[1])
@@ -450,7 +457,9 @@ def run_in_workers(args, todo: list[Episode], settings: EvalSettings) -> None:
                                                  "perception_params": settings.perception_params,
                                                  "dynamics_params": settings.dynamics_params,
                                                  "planner_params": settings.planner_params}}))
-        env = {**os.environ, "ROS_DOMAIN_ID": str((base + 1 + w) % 100), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
+        domain = claim_domain(preferred_domain() + w)  # held by this process until the workers end
+        print(f"medor-eval: worker {w + 1} on ROS domain {domain}", flush=True)
+        env = {**os.environ, "ROS_DOMAIN_ID": str(domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
         processes.append(subprocess.Popen([sys.executable, "-m", "medor_bringup.eval", "--out", str(args.out),
                                            "--worker-spec", str(spec)], env=env))
     failed = [p.args for p in processes if p.wait() != 0]

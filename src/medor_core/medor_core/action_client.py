@@ -5,8 +5,7 @@ number; on a ``MultiThreadedExecutor``, with the request sent from a worker thre
 that answers at once (sim_node accepts a goal within a millisecond), the executor can take and
 execute the response in between. ``execute`` then finds no pending request, logs "Ignoring
 unexpected goal response. There may be more than one action server", and the goal's future never
-completes: the planner waited ``goal_timeout_s`` on a goal the simulator had already executed (seen
-in medor-eval: once in its first 75 goals). rclpy fixed it upstream (ros2/rclpy#1308, backported as
+completes (test/test_action_client.py forces the interleaving and shows it). rclpy fixed it upstream (ros2/rclpy#1308, backported as
 #1517/#1519) with a lock around the bookkeeping; the Jazzy wheels this project installs predate
 that, so this subclass does the same: sending a request and recording it happen under one lock,
 and ``execute`` takes that lock before it looks a response up. A response can only exist once its
