@@ -54,6 +54,7 @@ def test_the_smoke_run_writes_results_the_table_plots_and_strips(smoke):
         assert (out / "episodes" / f"{row['method']}-shirt-flattening-0.png").stat().st_size > 5000
     table = (out / "table.md").read_text()
     assert "| Shirt | Random |" in table and "| Shirt | Oracle (ground-truth mesh) |" in table
+    assert "## Seconds" in table and "| Shirt | Random | 1 |" in table  # the speed report
     assert (out / "ni_shirt.png").stat().st_size > 5000
 
 
@@ -91,3 +92,15 @@ def test_a_killed_evaluation_resumes_without_losing_or_repeating_an_episode(smok
     assert "1 episodes to run (1 done before)" in run.stdout
     keys = [(r["method"], r["state"]) for r in results(out)]
     assert sorted(keys) == [("oracle", 0), ("random", 0)]
+
+
+def test_the_speed_report_averages_episodes_and_decision_stages():
+    from medor_bringup.evaluation import timing_markdown
+
+    decision = {"perception_s": 1.0, "finetune_s": 0.5, "rollouts_s": 4.0, "scoring_s": 1.0, "execution_s": 2.0}
+    rows = [{"category": "Shirt", "method": "medor", "seconds": s, "timings": [decision] * 3} for s in (30.0, 50.0)]
+    rows.append({"category": "Trousers", "method": "random", "seconds": 600.0, "timings": [dict(decision)]})
+    report = timing_markdown(rows, categories_for_estimate=5)
+    assert "| Shirt | MEDOR | 2 | 40.0 | 1.00 | 0.50 | 4.00 | 1.00 | 2.00 |" in report
+    assert "- Shirt: 1 min of episodes" in report and "- Trousers: 10 min of episodes" in report
+    assert "estimate for 5 categories with the same methods and states: 0.5 h" in report  # 5 x (80 + 600) / 2 s = 0.47 h

@@ -53,6 +53,7 @@ from medor_bringup.evaluation import (
     plan_episodes,
     plot_ni,
     table_markdown,
+    timing_markdown,
 )
 from medor_bringup.processes import NodeProcess, parse_node_params, start_node, stop_nodes
 from medor_core.domain import claim_domain
@@ -357,6 +358,7 @@ def write_outputs(out: Path, actions: int, missing: dict) -> str:
     rows = ResultsStore(out / "results.jsonl").read()
     table = table_markdown(rows, actions, missing, header="# medor-eval: normalized improvement (NI), mean ± std "
                                                           "over the test states; [the paper's Table 1]")
+    table += "\n## Seconds (mean per episode and per decision)\n\n" + timing_markdown(rows)
     tmp = out / ".table.md.tmp"
     tmp.write_text(table)
     os.replace(tmp, out / "table.md")

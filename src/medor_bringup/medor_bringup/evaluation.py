@@ -185,6 +185,39 @@ def table_markdown(rows: list[dict], actions: int = 3, missing: dict[tuple, str]
     return "\n".join(lines) + "\n"
 
 
+STAGES = ("perception_s", "finetune_s", "rollouts_s", "scoring_s", "execution_s")
+
+
+def timing_markdown(rows: list[dict], categories_for_estimate: int = 5) -> str:
+    """The speed report: per category and method, the episodes run, mean seconds per episode and per
+    decision stage; then the wall time of one worker per category (every method's episodes, both
+    tasks, as many states as were run) and, from its mean, an estimate for ``categories_for_estimate``
+    categories."""
+    groups: dict[tuple, list[dict]] = {}
+    for row in rows:
+        groups.setdefault((row["category"], row["method"]), []).append(row)
+    lines = ["| category | method | episodes | s / episode | " + " | ".join(
+        f"{stage[:-2]} s" for stage in STAGES) + " |", "|---|---|---|---|" + "---|" * len(STAGES)]
+    per_category: dict[str, float] = {}
+    for (category, method) in sorted(groups, key=lambda k: (k[0], METHODS.index(k[1]) if k[1] in METHODS else 99)):
+        episodes = groups[(category, method)]
+        decisions = [t for r in episodes for t in r.get("timings", [])]
+        seconds = [float(r.get("seconds", math.nan)) for r in episodes]
+        per_category[category] = per_category.get(category, 0.0) + float(np.nansum(seconds))
+        stage_means = [float(np.mean([d.get(stage, 0.0) for d in decisions])) if decisions else math.nan
+                       for stage in STAGES]
+        lines.append(f"| {category} | {METHOD_LABELS.get(method, method)} | {len(episodes)} | "
+                     f"{np.nanmean(seconds):.1f} | " + " | ".join(f"{v:.2f}" for v in stage_means) + " |")
+    if per_category:
+        lines.append("")
+        lines += [f"- {category}: {total / 60:.0f} min of episodes (one worker)" for category, total in
+                  per_category.items()]
+        estimate = float(np.mean(list(per_category.values()))) * categories_for_estimate
+        lines.append(f"- estimate for {categories_for_estimate} categories with the same methods and states: "
+                     f"{estimate / 3600:.1f} h of episodes (one worker; test states and start-up not counted)")
+    return "\n".join(lines) + "\n"
+
+
 def plot_ni(path: str | Path, rows: list[dict], category: str, actions: int) -> None:
     """NI against the number of actions, one line per method, flattening and canonicalization side by side."""
     import matplotlib
