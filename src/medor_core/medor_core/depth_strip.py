@@ -26,7 +26,8 @@ def write_depth_strip(path: str | Path, frames: list[DepthFrame], actions: list[
 
     pose = top_down_pose() if world_from_camera is None else world_from_camera
     rows = 2 if meshes else 1
-    fig, axes = plt.subplots(rows, len(frames), figsize=(3.2 * len(frames), 3.4 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, len(frames), figsize=(3.2 * len(frames), 3.4 * rows), squeeze=False,
+                             layout="constrained")  # titles never overlap the row above
     for i, (ax, frame) in enumerate(zip(axes[0], frames)):
         camera = PinholeCamera(frame.intrinsics, pose)
         ax.imshow(frame.depth, cmap="viridis_r", vmin=0.5, vmax=0.65)
@@ -52,6 +53,5 @@ def write_depth_strip(path: str | Path, frames: list[DepthFrame], actions: list[
             below.set_ylim(frame.intrinsics.height - 0.5, -0.5)
             below.axis("off")
     fig.suptitle(suptitle, fontsize=10)
-    fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
