@@ -313,7 +313,10 @@ def test_replay_loops_a_topic_until_sigint(decision_bag, playback_listener):
     assert player.returncode == 0, output
     assert "Traceback" not in output and "(stopped)" in output, output
     indices = [msg.index for _, msg in received["decisions"]]
-    assert indices[:2 * DECISIONS + 2] == [0, 1, 2, 3, 4, 0, 1, 2, 3, 4, 0, 1]
+    # the bag's 5 decisions again and again, none lost once matched (under load, matching can take
+    # longer than the start delay, so the first heard need not be index 0)
+    assert len(indices) >= 2 * DECISIONS + 2
+    assert all(b == (a + 1) % DECISIONS for a, b in zip(indices, indices[1:])), indices
     assert not received["meshes"]  # not in --topics
 
 
