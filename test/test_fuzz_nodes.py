@@ -306,7 +306,7 @@ def test_sigterm_ends_each_node_cleanly_leaving_no_child_behind(name, overrides,
                     for pid in open(f"/proc/{process.pid}/task/{task}/children").read().split()]
         threads = len(os.listdir(f"/proc/{process.pid}/task"))
         process.send_signal(signal.SIGTERM)
-        output = process.communicate(timeout=20)[0]
+        output = process.communicate(timeout=60)[0]  # 5 s alone; over 20 s once with two evaluations beside CI
     finally:
         executor.shutdown()
         node.destroy_node()
