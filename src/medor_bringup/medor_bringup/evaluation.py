@@ -163,7 +163,7 @@ def table_markdown(rows: list[dict], actions: int = 3, missing: dict[tuple, str]
         + " | states |", "|---|---|" + "---|" * (2 * actions) + "---|"]
     for category in categories:
         for method in METHODS:
-            cells, counts = [], []
+            cells = []
             present = False
             for task in tasks:
                 key = (category, task, method)
@@ -172,7 +172,6 @@ def table_markdown(rows: list[dict], actions: int = 3, missing: dict[tuple, str]
                     if key in summary:
                         present = True
                         mean, std, count = summary[key][k]
-                        counts.append(count)
                         ours = _cell(mean, std)
                     else:
                         ours = f"missing: {reason}" if reason and k == 0 else ("-" if not reason else "")
@@ -180,8 +179,11 @@ def table_markdown(rows: list[dict], actions: int = 3, missing: dict[tuple, str]
                     paper = PAPER.get(key)
                     cells.append(ours + (f" [{paper[k][0]:.2f} ± {paper[k][1]:.2f}]" if paper and k < 3 else ""))
             if present:
-                lines.append(f"| {category} | {METHOD_LABELS[method]} | " + " | ".join(cells)
-                             + f" | {max(counts) if counts else 0} |")
+                per_task = [summary[(category, t, method)][0][2] for t in tasks if (category, t, method) in summary]
+                states = (str(per_task[0]) if len(set(per_task)) == 1 else  # a row still running or cut short
+                          " / ".join(str(summary[(category, t, method)][0][2]) if (category, t, method) in summary
+                                     else "0" for t in tasks)) if per_task else "0"
+                lines.append(f"| {category} | {METHOD_LABELS[method]} | " + " | ".join(cells) + f" | {states} |")
     return "\n".join(lines) + "\n"
 
 
