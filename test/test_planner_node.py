@@ -189,10 +189,13 @@ def test_the_planner_gives_up_the_goal_of_a_killed_sim_node_and_goes_on_with_the
         killed = time.monotonic()
         assert spin_until(executor, lambda: DecisionState.LOST in states(), 10.0), states()
         noticed = time.monotonic() - killed
-        second = start_node("sim_node", {**sim, "move_steps": 20}, tmp_path)
+        (tmp_path / "second").mkdir()
+        second = start_node("sim_node", {**sim, "move_steps": 20}, tmp_path / "second")  # its own log file
         assert spin_until(executor, lambda: DecisionState.SUCCEEDED in states() or planner.poll() is not None, 90.0)
     finally:
         output = stop_process(planner)
+        if second is not None:
+            stop_process(second.process)  # SIGINT: it ends and its log is complete before it is read
         for sim_process in (first, second):
             if sim_process is not None and sim_process.process.poll() is None:
                 sim_process.process.kill()
