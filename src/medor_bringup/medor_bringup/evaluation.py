@@ -171,7 +171,7 @@ def table_markdown(rows: list[dict], actions: int = 3, missing: dict[tuple, str]
                 for k in range(actions):
                     if key in summary:
                         present = True
-                        mean, std, count = summary[key][k]
+                        mean, std, _ = summary[key][k]
                         ours = _cell(mean, std)
                     else:
                         ours = f"missing: {reason}" if reason and k == 0 else ("-" if not reason else "")
@@ -179,10 +179,11 @@ def table_markdown(rows: list[dict], actions: int = 3, missing: dict[tuple, str]
                     paper = PAPER.get(key)
                     cells.append(ours + (f" [{paper[k][0]:.2f} ± {paper[k][1]:.2f}]" if paper and k < 3 else ""))
             if present:
-                per_task = [summary[(category, t, method)][0][2] for t in tasks if (category, t, method) in summary]
-                states = (str(per_task[0]) if len(set(per_task)) == 1 else  # a row still running or cut short
-                          " / ".join(str(summary[(category, t, method)][0][2]) if (category, t, method) in summary
-                                     else "0" for t in tasks)) if per_task else "0"
+                counts = [summary[(category, t, method)][0][2] if (category, t, method) in summary else 0
+                          for t in tasks]
+                run = {c for c in counts if c}
+                # one number, or flattening / canonicalization where a row is still running or was cut short
+                states = str(run.pop()) if len(run) == 1 else " / ".join(map(str, counts)) if run else "0"
                 lines.append(f"| {category} | {METHOD_LABELS[method]} | " + " | ".join(cells) + f" | {states} |")
     return "\n".join(lines) + "\n"
 
