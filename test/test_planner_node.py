@@ -191,7 +191,9 @@ def test_the_planner_gives_up_the_goal_of_a_killed_sim_node_and_goes_on_with_the
         noticed = time.monotonic() - killed
         (tmp_path / "second").mkdir()
         second = start_node("sim_node", {**sim, "move_steps": 20}, tmp_path / "second")  # its own log file
-        assert spin_until(executor, lambda: DecisionState.SUCCEEDED in states() or planner.poll() is not None, 90.0)
+        # a success after the lost goal: the first goal may have succeeded before the kill on a fast machine
+        succeeded_after_loss = lambda: DecisionState.SUCCEEDED in states()[states().index(DecisionState.LOST):]  # noqa: E731
+        assert spin_until(executor, lambda: succeeded_after_loss() or planner.poll() is not None, 90.0)
     finally:
         output = stop_process(planner)
         if second is not None:
@@ -203,7 +205,7 @@ def test_the_planner_gives_up_the_goal_of_a_killed_sim_node_and_goes_on_with_the
         node.destroy_node()
     lost = next(d for d in decisions if d.state == DecisionState.LOST)
     assert "the executor vanished" in lost.reason and noticed < 5.0, (lost.reason, noticed)
-    assert DecisionState.SUCCEEDED in states(), output
+    assert succeeded_after_loss(), (states(), output)
     assert "resumed Sheet seed 1" in second.log.read_text()
 
 
