@@ -7,12 +7,12 @@ import pytest
 
 from medor_core.camera import PinholeCamera
 from medor_core.canonical import lying_pose
+from medor_core.corners import harris_corner_pixels
 from medor_core.topology import edge_lengths, unique_edges
 from medor_sim_bridge.episodes import (
     EpisodeParams,
     TestStateSpec,
     generate_test_states,
-    harris_corner_pixels,
     load_test_states,
     random_initial_state,
     save_test_states,

@@ -47,6 +47,49 @@ def test_sampled_picks_are_visible_vertices_and_places_follow_the_reference_dist
     assert (moves[:, 0] > 0).mean() == pytest.approx(0.5, abs=0.1)
 
 
+def test_corner_picks_gather_at_the_corners_of_the_silhouette_and_stay_visible_vertices():
+    sheet = flat_sheet(17, 0.16)
+    visibility = np.ones(sheet.num_vertices, bool)
+    visibility[::5] = False
+    mesh = ClothMesh(positions=sheet.positions, faces=sheet.faces, visibility=visibility)
+    corners = np.array([[sx * 0.08, sy * 0.08] for sx in (-1, 1) for sy in (-1, 1)])
+
+    def share_near_corners(strategy: str) -> float:
+        config = SamplerConfig(num_candidates=400, include_noop=False, pick_strategy=strategy)
+        candidates = sample_actions(mesh, CAMERA, np.random.default_rng(3), config)
+        assert visibility[candidates.pick_vertices].all()
+        np.testing.assert_array_equal(candidates.picks, mesh.positions[candidates.pick_vertices])
+        distance = np.linalg.norm(candidates.picks[:, None, :2] - corners[None], axis=2).min(axis=1)
+        return float((distance < 0.025).mean())
+
+    # the four 2.5 cm corner regions are 8% of the sheet (bbox: 20%, its margin maps onto the border);
+    # Harris corners take 90% of the picks there
+    bbox, at_corners = share_near_corners("bbox"), share_near_corners("corners")
+    assert bbox < 0.3 and at_corners > 0.8, (bbox, at_corners)
+
+
+def test_places_outside_the_workspace_are_redrawn_before_they_are_clipped():
+    sheet = flat_sheet(9, 0.16)
+    near_edge = ClothMesh(positions=sheet.positions + [0.2, 0.0, 0.0], faces=sheet.faces)
+    limit = SamplerConfig.workspace_half_extent
+
+    def on_the_edge(redraws: int) -> float:
+        config = SamplerConfig(num_candidates=400, include_noop=False, place_redraws=redraws)
+        places = sample_actions(near_edge, CAMERA, np.random.default_rng(4), config).places
+        assert (np.abs(places[:, :2]) <= limit + 1e-12).all()
+        return float(np.isclose(places[:, 0], limit).mean())
+
+    assert on_the_edge(0) > 0.2  # clipped: piled up on the edge
+    assert on_the_edge(20) < 0.01
+
+
+def test_an_unknown_pick_strategy_is_refused():
+    from medor_core.types import InvalidDataError
+
+    with pytest.raises(InvalidDataError, match="pick_strategy"):
+        SamplerConfig(pick_strategy="edges")
+
+
 def test_batched_coverage_agrees_with_the_exact_metric():
     rng = np.random.default_rng(2)
     meshes = rng.uniform(-0.1, 0.1, (6, 200, 3))

@@ -21,6 +21,7 @@ setup(
     license="Apache-2.0",
     entry_points={"console_scripts": [
         "medor-train-dynamics = medor_dynamics.train:main",
+        "medor-calibrate-xpbd = medor_dynamics.calibrate:main",
         "dynamics_node = medor_dynamics.dynamics_node:main",
     ]},
 )

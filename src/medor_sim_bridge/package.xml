@@ -16,7 +16,6 @@
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
-  <exec_depend>python3-opencv</exec_depend>
   <!-- open3d, pybullet and mujoco have no rosdep keys for Ubuntu noble: pip install -r requirements-libs.in -->
 
   <test_depend>python3-pytest</test_depend>

@@ -37,6 +37,8 @@ _LIMITS = PredictorLimits()
 PARAMETERS = [
     ParameterSpec("model", "xpbd", "dynamics model: xpbd (no weights) or gnn", choices=MODELS),
     ParameterSpec("checkpoint", "", "model.pt of medor-train-dynamics, for model gnn"),
+    ParameterSpec("xpbd_params_file", "", "model xpbd: per-category parameters of medor-calibrate-xpbd (a path, or "
+                  "a file name of share/medor_dynamics/config such as xpbd_calibrated.yaml); empty: the defaults"),
     ParameterSpec("device", "cpu", "torch device", choices=("cpu", "cuda")),
     ParameterSpec("dtype", "float32", "rollout dtype", choices=("float32", "bfloat16", "float64")),
     ParameterSpec("chunk_size", 512, "candidates rolled out together", low=1, high=4096),
@@ -63,7 +65,8 @@ class DynamicsNode(Node):
         values = declare_parameters(self, PARAMETERS, argv)
         refuse_unappliable_changes(self, PARAMETERS)
         torch.set_num_threads(values["torch_threads"])
-        model = make_model(values["model"], values["checkpoint"], values["device"], values["compile"])
+        model = make_model(values["model"], values["checkpoint"], values["device"], values["compile"],
+                           values["xpbd_params_file"])
         config = RolloutConfig(pull_steps=values["pull_steps"], settle_steps=values["settle_steps"],
                                chunk_size=values["chunk_size"], device=values["device"], dtype=values["dtype"])
         limits = PredictorLimits(max_actions=values["max_actions"], max_vertices=values["max_vertices"],

@@ -2,13 +2,16 @@
 
 ``make_model("xpbd")`` needs no weights; ``make_model("gnn", checkpoint)`` loads a checkpoint of
 ``medor-train-dynamics`` (weights_only) and fails at start-up with the file and field named when it
-is missing or malformed; ``compile=True`` runs the GNN through torch.compile, which
+is missing or malformed; ``make_model("xpbd", xpbd_params_file=...)`` uses the per-category
+parameters of ``medor-calibrate-xpbd`` (``CategoryModels``); ``compile=True`` runs the GNN through torch.compile, which
 ``RolloutPredictor.warm_up`` then compiles before the first request.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -21,11 +24,46 @@ from medor_dynamics.xpbd import XpbdModel
 MODELS = ("xpbd", "gnn")
 
 
-def make_model(kind: str, checkpoint: str = "", device: str = "cpu", compile: bool = False):
+class CategoryModels:
+    """One model per garment category (``medor-calibrate-xpbd``'s XPBD parameters), ``default`` for
+    meshes of any other category or none."""
+
+    def __init__(self, default, by_category: dict):
+        self.default = default
+        self.by_category = dict(by_category)
+
+    def for_category(self, category: str):
+        return self.by_category.get(category, self.default)
+
+
+def resolve_xpbd_params_file(value: str) -> Path:
+    """A bare file name is one of medor_dynamics' installed config files
+    (``share/medor_dynamics/config``, e.g. the shipped ``xpbd_calibrated.yaml``); a path is a path."""
+    if os.sep in value or "/" in value:
+        return Path(value)
+    from medor_core.paths import package_config
+
+    try:
+        return package_config("medor_dynamics", value)
+    except LookupError as error:
+        raise ValueError(f"xpbd_params_file {value!r}: {error}") from None
+
+
+def make_model(kind: str, checkpoint: str = "", device: str = "cpu", compile: bool = False,
+               xpbd_params_file: str = ""):
+    """``xpbd_params_file`` (model xpbd): a ``medor-calibrate-xpbd`` file; its categories get their
+    fitted parameters (a ``CategoryModels``). A bad file fails here, naming the file and field."""
     if kind == "xpbd":
         if compile:
             raise ValueError("compile: only model 'gnn' is compiled; use compile false with 'xpbd'")
+        if xpbd_params_file:
+            from medor_dynamics.calibrate import load_calibration
+
+            table = load_calibration(resolve_xpbd_params_file(xpbd_params_file))
+            return CategoryModels(XpbdModel(), {category: XpbdModel(params) for category, params in table.items()})
         return XpbdModel()
+    if xpbd_params_file:
+        raise ValueError("xpbd_params_file: only model 'xpbd' reads it; leave it empty with 'gnn'")
     if kind == "gnn":
         if not checkpoint:
             raise ValueError("model 'gnn' needs the checkpoint parameter (a model.pt of medor-train-dynamics)")
@@ -57,8 +95,9 @@ class RolloutPredictor:
     def __call__(self, request: RolloutRequest) -> RolloutResult:
         """Raises InvalidDataError for requests the model cannot take."""
         self.check(request)
+        model = self.model.for_category(request.mesh.category) if isinstance(self.model, CategoryModels) else self.model
         with torch.no_grad():
-            return predict(self.model, request, self.config)
+            return predict(model, request, self.config)
 
     def check(self, request: RolloutRequest) -> None:
         """Raises InvalidDataError naming why ``request`` is beyond this predictor (cheap: no rollout)."""
@@ -85,4 +124,4 @@ class RolloutPredictor:
 
     def warm_up(self) -> None:
         """Compile (a compiled GNN) or fill the caches now, on a small grid, not in the first request."""
-        warm_up(self.model, self.config)
+        warm_up(self.model.default if isinstance(self.model, CategoryModels) else self.model, self.config)

@@ -71,12 +71,18 @@ class MeshRecord:
     actions: list[ActionRecord]
 
 
-def load_records(directory: str | Path) -> list[MeshRecord]:
+def records_of(trajectories) -> list[MeshRecord]:
+    """The planning-mesh records of medor-collect trajectories (``medor_core.dataset.Trajectory``)."""
     records = []
-    for t in read_dataset(directory):
+    for t in trajectories:
         actions = [ActionRecord(t.action_planning_positions[a].astype(np.float32), t.action_picker[a],
                                 int(t.picked_planning_vertex[a])) for a in range(len(t.picks))]
         records.append(MeshRecord(t.planning_faces, t.planning_rest.astype(np.float64), actions))
+    return records
+
+
+def load_records(directory: str | Path) -> list[MeshRecord]:
+    records = records_of(read_dataset(directory))
     if not records:
         raise ValueError(f"{directory}: no trajectories")
     return records

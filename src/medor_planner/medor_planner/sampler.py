@@ -1,12 +1,20 @@
 """Random-shooting action sampler (DESIGN.md section 9, MEDOR reference code).
 
-Pick: a pixel drawn uniformly in the bounding box of the mesh's projection, expanded by
-``bbox_margin_px`` pixels of a ``margin_reference_width``-pixel image (reference code: 30 px of a
-720 px image, scaled to the camera's width), back-projected onto the plane at the mesh's mean
-visible height, and mapped to the nearest VISIBLE vertex. Place: a direction with x, y ~
-U(-0.5, 0.5) and vertical z ~ U(0, 0.5), normalised, times a distance ~ U[0.05, 0.2] m. A no-op
-(place = pick) is appended when ``include_noop``. Places are clipped into the workspace, which
-the executor would otherwise reject.
+Pick, ``pick_strategy``:
+
+- ``"bbox"`` (reference code): a pixel drawn uniformly in the bounding box of the mesh's projection,
+  expanded by ``bbox_margin_px`` pixels of a ``margin_reference_width``-pixel image (30 px of a
+  720 px image, scaled to the camera's width), back-projected onto the plane at the mesh's mean
+  visible height;
+- ``"corners"`` (as the data collection picks): with probability ``corner_probability`` a Harris
+  corner of the mesh's rendered silhouette, otherwise a uniform pixel of it, back-projected with its
+  rendered depth (meshes without faces fall back to ``"bbox"``);
+
+then mapped to the nearest VISIBLE vertex. Place: a direction with x, y ~ U(-0.5, 0.5) and vertical
+z ~ U(0, 0.5), normalised, times a distance ~ U[0.05, 0.2] m. A place outside the workspace (which
+the executor would reject) is redrawn up to ``place_redraws`` times with a new direction and
+distance, then clipped into it (``place_redraws`` 0: clipped at once, the old behaviour, which piles
+clipped places on the workspace edge). A no-op (place = pick) is appended when ``include_noop``.
 """
 
 from __future__ import annotations
@@ -16,18 +24,29 @@ from dataclasses import dataclass
 import numpy as np
 
 from medor_core.camera import PinholeCamera
-from medor_core.types import ClothMesh
+from medor_core.corners import harris_corner_pixels
+from medor_core.raycast import render
+from medor_core.types import ClothMesh, InvalidDataError
 from medor_core.workspace import WORKSPACE_HALF_EXTENT_M
+
+PICK_STRATEGIES = ("bbox", "corners")
 
 
 @dataclass(frozen=True)
 class SamplerConfig:
     num_candidates: int = 500  # paper
     include_noop: bool = True
+    pick_strategy: str = "bbox"
+    corner_probability: float = 0.9  # "corners": share of picks at Harris corners (data collection)
     bbox_margin_px: float = 30.0
     margin_reference_width: int = 720
     distance_range: tuple[float, float] = (0.05, 0.2)  # m
-    workspace_half_extent: float = WORKSPACE_HALF_EXTENT_M  # places are clipped into the workspace
+    place_redraws: int = 0  # redraws of a place outside the workspace before clipping it
+    workspace_half_extent: float = WORKSPACE_HALF_EXTENT_M  # places are kept in the workspace
+
+    def __post_init__(self) -> None:
+        if self.pick_strategy not in PICK_STRATEGIES:
+            raise InvalidDataError(f"pick_strategy: {self.pick_strategy!r} is not one of {PICK_STRATEGIES}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -40,29 +59,72 @@ class Candidates:
     has_noop: bool
 
 
+def _bbox_pick_points(positions: np.ndarray, candidates: np.ndarray, camera: PinholeCamera, k: int,
+                      rng: np.random.Generator, config: SamplerConfig) -> np.ndarray:
+    """(k, 3) points: uniform pixels of the expanded projected bounding box on the mean-height plane."""
+    pixels, _ = camera.project(positions)
+    margin = config.bbox_margin_px * camera.intrinsics.width / config.margin_reference_width
+    low, high = np.nanmin(pixels, axis=0) - margin, np.nanmax(pixels, axis=0) + margin
+    uv = rng.uniform(low, high, size=(k, 2))
+    height = positions[candidates, 2].mean()
+    rays = _world_rays(camera, uv)
+    origin = camera.world_from_camera[:3, 3]
+    return origin + rays * ((height - origin[2]) / rays[:, 2])[:, None]
+
+
+def _corner_pick_points(mesh: ClothMesh, camera: PinholeCamera, k: int, rng: np.random.Generator,
+                        config: SamplerConfig) -> np.ndarray | None:
+    """(k, 3) points on the rendered mesh at Harris corners of its silhouette (or uniform silhouette
+    pixels); None when the mesh covers no pixel."""
+    frame = render(camera, mesh.positions, mesh.faces, table=False)
+    cloth = np.argwhere(frame.mask)
+    if not len(cloth):
+        return None
+    corners = harris_corner_pixels(frame.mask)
+    pool = corners if len(corners) else cloth
+    at_corner = rng.random(k) < config.corner_probability
+    rows_cols = np.where(at_corner[:, None], pool[rng.integers(len(pool), size=k)], cloth[rng.integers(len(cloth), size=k)])
+    depth = frame.depth[rows_cols[:, 0], rows_cols[:, 1]].astype(np.float64)
+    uv = rows_cols[:, ::-1].astype(np.float64)  # (column, row) = (u, v)
+    camera_points = np.column_stack([(uv[:, 0] - camera.intrinsics.cx) / camera.intrinsics.fx,
+                                     (uv[:, 1] - camera.intrinsics.cy) / camera.intrinsics.fy, np.ones(k)]) * depth[:, None]
+    pose = camera.world_from_camera
+    return camera_points @ pose[:3, :3].T + pose[:3, 3]
+
+
+def _world_rays(camera: PinholeCamera, uv: np.ndarray) -> np.ndarray:
+    intr = camera.intrinsics
+    rays = np.column_stack([(uv[:, 0] - intr.cx) / intr.fx, (uv[:, 1] - intr.cy) / intr.fy, np.ones(len(uv))])
+    return rays @ camera.world_from_camera[:3, :3].T
+
+
+def _offsets(rng: np.random.Generator, n: int, config: SamplerConfig) -> np.ndarray:
+    direction = np.column_stack([rng.uniform(-0.5, 0.5, n), rng.uniform(-0.5, 0.5, n), rng.uniform(0.0, 0.5, n)])
+    direction /= np.linalg.norm(direction, axis=1, keepdims=True).clip(1e-9)
+    return direction * rng.uniform(*config.distance_range, size=(n, 1))
+
+
 def sample_actions(mesh: ClothMesh, camera: PinholeCamera, rng: np.random.Generator,
                    config: SamplerConfig = SamplerConfig()) -> Candidates:
     positions = mesh.positions.astype(np.float64)
     visible = mesh.visibility if mesh.visibility is not None and mesh.visibility.any() else np.ones(len(positions), bool)
     candidates = np.flatnonzero(visible)
-    pixels, _ = camera.project(positions)
-    margin = config.bbox_margin_px * camera.intrinsics.width / config.margin_reference_width
-    low, high = np.nanmin(pixels, axis=0) - margin, np.nanmax(pixels, axis=0) + margin
     k = config.num_candidates
-    uv = rng.uniform(low, high, size=(k, 2))
-    # back-project the pixels onto the plane z = mean height of the visible vertices
-    height = positions[candidates, 2].mean()
-    intr, pose = camera.intrinsics, camera.world_from_camera
-    rays = np.column_stack([(uv[:, 0] - intr.cx) / intr.fx, (uv[:, 1] - intr.cy) / intr.fy, np.ones(k)]) @ pose[:3, :3].T
-    origin = pose[:3, 3]
-    t = (height - origin[2]) / rays[:, 2]
-    points = origin + rays * t[:, None]
+    points = None
+    if config.pick_strategy == "corners" and mesh.num_faces:
+        points = _corner_pick_points(mesh, camera, k, rng, config)
+    if points is None:
+        points = _bbox_pick_points(positions, candidates, camera, k, rng, config)
     nearest = candidates[np.argmin(((points[:, None, :] - positions[None, candidates]) ** 2).sum(-1), axis=1)]
-    direction = np.column_stack([rng.uniform(-0.5, 0.5, k), rng.uniform(-0.5, 0.5, k), rng.uniform(0.0, 0.5, k)])
-    direction /= np.linalg.norm(direction, axis=1, keepdims=True).clip(1e-9)
     picks = positions[nearest]
-    places = picks + direction * rng.uniform(*config.distance_range, size=(k, 1))
-    places[:, :2] = np.clip(places[:, :2], -config.workspace_half_extent, config.workspace_half_extent)
+    places = picks + _offsets(rng, k, config)
+    limit = config.workspace_half_extent
+    for _ in range(config.place_redraws):
+        outside = np.flatnonzero(np.abs(places[:, :2]).max(axis=1) > limit)
+        if not len(outside):
+            break
+        places[outside] = picks[outside] + _offsets(rng, len(outside), config)
+    places[:, :2] = np.clip(places[:, :2], -limit, limit)
     if config.include_noop:
         picks = np.vstack([picks, positions[candidates[0]]])
         places = np.vstack([places, positions[candidates[0]]])

@@ -37,6 +37,7 @@ from scipy.spatial.transform import Rotation
 
 from medor_core.camera import PinholeCamera
 from medor_core.canonical import lying_pose, symmetry_yaws
+from medor_core.corners import harris_corner_pixels
 from medor_core.metrics import projected_area
 from medor_core.raycast import render
 from medor_sim_bridge.garments import DEFAULT_RESOLUTION_M, Garment, make_garment
@@ -101,15 +102,6 @@ def goal_set(world: ClothWorld, garment: Garment, params: EpisodeParams) -> np.n
     """(order, V, 3) float32 canonical goals, one per symmetry rotation."""
     return np.stack([flattened_pose(world, garment, params, yaw, params.goal_gravity_scale)
                      for yaw in symmetry_yaws(garment.category)]).astype(np.float32)
-
-
-def harris_corner_pixels(mask: np.ndarray) -> np.ndarray:
-    """(C, 2) int (row, column) cloth pixels that are Harris corners of the cloth mask."""
-    import cv2
-
-    response = cv2.cornerHarris(mask.astype(np.float32), blockSize=3, ksize=3, k=0.04)
-    corners = np.argwhere((response > 0.01 * response.max()) & mask) if response.max() > 0 else np.zeros((0, 2))
-    return corners.astype(int)
 
 
 def random_pick(positions: np.ndarray, mask: np.ndarray, depth: np.ndarray, camera: PinholeCamera,

@@ -1,0 +1,131 @@
+"""Probe: what one pick-and-place can do from saved test states, measured in the simulator.
+
+For each chosen flattening test state, ``--candidates`` actions drawn by the planner's sampler
+(``--pick-strategies``, ``--place-redraws``) from the ground-truth planning mesh are executed in the
+simulator from that state (``SimulatedRollouts``: a freshly loaded world per candidate, the
+executor's refusals and undos mirrored) and scored with the evaluation's coverage (projected area of
+the dense sim mesh) as NI = (C_1 - C_0) / (C_max - C_0). Per variant it prints the mean NI, the
+share of actions that raise coverage, the best NI and the mean of the best 5: the best of K is what
+one greedy step of a planner with a perfect model and K candidates gets. ``--mujoco NAME=VALUE``
+overrides ``MujocoParams`` fields for the candidates (not for the saved start states), so
+simulator changes are compared on the same starts and the same candidates; with ``--regenerate``
+the test states themselves (start poses and C_max) are made again by the test-state protocol under
+the overridden physics (same garments, same seeds), since a start made by other physics is not at
+rest in these.
+
+Usage: .venv/bin/python bench/probe_actions.py --states runs/table/test_states/shirt-flattening.npz
+[--indices 0 1 2] [--candidates 40] [--pick-strategies bbox corners] [--mujoco friction=1.2]
+[--regenerate] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import tempfile
+import time
+
+import numpy as np
+from tqdm import tqdm
+
+from medor_core.metrics import normalized_improvement_flattening, projected_area
+from medor_core.types import EpisodeRequest, PickPlaceAction, RolloutRequest
+from medor_planner.sampler import PICK_STRATEGIES, SamplerConfig, sample_actions
+from medor_sim_bridge.episodes import TestStateSpec, generate_test_state, load_test_states, save_test_states
+from medor_sim_bridge.sim_session import SimConfig, SimSession
+from medor_sim_bridge.simulated_rollouts import SimulatedRollouts
+from medor_sim_bridge.world import MujocoParams, WorldConfig, make_world
+
+
+def parse_overrides(items: list[str]) -> dict:
+    fields = {f.name: f for f in dataclasses.fields(MujocoParams)}
+    overrides = {}
+    for item in items:
+        name, _, value = item.partition("=")
+        if name not in fields:
+            raise SystemExit(f"--mujoco {item!r}: {name!r} is not a MujocoParams field ({', '.join(fields)})")
+        default = getattr(MujocoParams(), name)
+        overrides[name] = tuple(float(v) for v in value.split(",")) if isinstance(default, tuple) else type(default)(value)
+    return overrides
+
+
+def probe_state(session: SimSession, rollouts: SimulatedRollouts, index: int, coverage_max: float,
+                sampler: SamplerConfig, rng: np.random.Generator) -> np.ndarray:
+    """(K,) NI of K sampled actions from test state ``index``."""
+    session.reset(EpisodeRequest(initial_state_mode="test_set", test_state_index=index))
+    observation = session.observe()
+    candidates = sample_actions(observation.cloth, session.camera, rng, sampler)
+    full = observation.full
+    request = RolloutRequest(mesh=full, picks=candidates.picks, places=candidates.places,
+                             pick_vertices=np.zeros(len(candidates.picks), np.int64))
+    refused = np.array([session.goal_problem(PickPlaceAction(pick=p, place=q, frame_id=full.frame_id)) is not None
+                        for p, q in zip(candidates.picks, candidates.places)], bool)
+    minimum = session.config.min_visible_fraction
+    result = rollouts(session.garment, full.positions, np.arange(full.num_vertices), request, refused=refused,
+                      keep=lambda after: session.fraction_in_view(after) >= minimum)
+    coverage_0 = projected_area(full.positions, full.faces)
+    return np.array([normalized_improvement_flattening(projected_area(final, full.faces), coverage_0, coverage_max)
+                     for final in result.final_positions])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--states", required=True, help="a flattening test-state file (medor-test-states, medor-eval)")
+    parser.add_argument("--indices", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--candidates", type=int, default=40)
+    parser.add_argument("--pick-strategies", nargs="+", default=list(PICK_STRATEGIES), choices=PICK_STRATEGIES)
+    parser.add_argument("--place-redraws", type=int, default=0)
+    parser.add_argument("--distance", type=float, nargs=2, default=SamplerConfig.distance_range, metavar=("MIN", "MAX"))
+    parser.add_argument("--mujoco", nargs="*", default=[], metavar="NAME=VALUE")
+    parser.add_argument("--regenerate", action="store_true", help="make the test states again under the overrides")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--json", help="write every candidate's NI here")
+    args = parser.parse_args()
+    states = load_test_states(args.states)
+    overrides = parse_overrides(args.mujoco)
+    world_config = WorldConfig(mujoco=dataclasses.replace(MujocoParams(), **overrides))
+    state_file = args.states
+    if args.regenerate:
+        state_file = tempfile.mkstemp(suffix=".npz")[1]
+        world, camera = make_world(world_config), SimSession(SimConfig()).camera
+        for index in tqdm(args.indices, desc="regenerating states", unit="state"):
+            garment_seed = states[index].garment_seed
+            spec = TestStateSpec(states[index].category, "flattening", len(states), seed=garment_seed // 100_000,
+                                 resolution=states[index].resolution)
+            states[index] = generate_test_state(world, camera, spec, garment_seed % 100_000)
+        world.close()
+        save_test_states(state_file, states)
+    session = SimSession(SimConfig(category=states[0].category, test_state_file=state_file))
+    rollouts = SimulatedRollouts(world_config, session.config.primitive)
+    results = {}
+    start = time.perf_counter()
+    with tqdm(total=len(args.pick_strategies) * len(args.indices), desc="states", unit="state") as bar:
+        for strategy in args.pick_strategies:
+            sampler = SamplerConfig(num_candidates=args.candidates, include_noop=False, pick_strategy=strategy,
+                                    place_redraws=args.place_redraws, distance_range=tuple(args.distance))
+            for index in args.indices:
+                rng = np.random.default_rng([args.seed, index])
+                results[(strategy, index)] = probe_state(session, rollouts, index, states[index].coverage_max,
+                                                         sampler, rng)
+                bar.update()
+    session.close()
+    rollouts.close()
+    print(f"{states[0].category}, states {args.indices}, {args.candidates} candidates each, mujoco {overrides or 'defaults'}"
+          f"{' (states regenerated)' if args.regenerate else ''}, "
+          f"place redraws {args.place_redraws}, distance {args.distance}; {time.perf_counter() - start:.0f} s")
+    print("| pick | mean NI | improves | best NI | best-5 mean |")
+    print("|---|---|---|---|---|")
+    for strategy in args.pick_strategies:
+        ni = [results[(strategy, i)] for i in args.indices]
+        best = [np.max(x) for x in ni]
+        top5 = [np.sort(x)[-5:].mean() for x in ni]
+        print(f"| {strategy} | {np.mean(np.concatenate(ni)):+.3f} | {np.mean(np.concatenate(ni) > 0.01):.0%} | "
+              f"{np.mean(best):+.3f} | {np.mean(top5):+.3f} |")
+    if args.json:
+        with open(args.json, "w") as out:
+            json.dump({"args": vars(args), "ni": {f"{s}/{i}": v.tolist() for (s, i), v in results.items()}}, out)
+
+
+if __name__ == "__main__":
+    main()

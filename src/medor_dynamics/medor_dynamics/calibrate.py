@@ -1,0 +1,155 @@
+"""``medor-calibrate-xpbd``: fit the XPBD model's parameters per category to recorded simulator motion.
+
+For each category of a medor-collect directory, the trajectories are split as the GNN's training
+splits them (the first ``validation_fraction`` held out), and a seeded random search over
+``friction``, ``damping``, ``bend_compliance``, ``relaxation`` and ``iterations`` (trial 0: the
+current defaults) minimises the final mean vertex error of up to ``--train-actions`` recorded
+pick-and-places of the training split (``medor_dynamics.train.validation_error``: each action
+rolled out from its recorded start with its recorded picker path). The best trial is then scored
+on the held-out split, next to the defaults and "no motion". The result is one YAML file
+(written atomically), one section per category with the parameters and those three errors;
+dynamics_node and the in-process planner read it through their ``xpbd_params_file`` parameter
+and use a category's section for meshes of that category (the defaults for the others).
+
+Usage: ``medor-calibrate-xpbd --data data/collect-s0 --trials 40 --out models/xpbd_calibrated.yaml``
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+
+from medor_dynamics.xpbd import XpbdParams
+
+#: Fitted fields and their search ranges: (low, high, "uniform" | "log" | "choice").
+SEARCH_SPACE = {
+    "friction": (0.0, 0.9, "uniform"),
+    "damping": (0.85, 1.0, "uniform"),
+    "bend_compliance": (1e-4, 3e-2, "log"),
+    "relaxation": (1.0, 1.9, "uniform"),
+    "iterations": ((4, 5, 6, 8), None, "choice"),
+}
+FITTED_FIELDS = tuple(SEARCH_SPACE)
+
+
+def draw_params(rng: np.random.Generator) -> XpbdParams:
+    values = {}
+    for name, (low, high, kind) in SEARCH_SPACE.items():
+        if kind == "uniform":
+            values[name] = float(rng.uniform(low, high))
+        elif kind == "log":
+            values[name] = float(np.exp(rng.uniform(np.log(low), np.log(high))))
+        else:
+            values[name] = int(rng.choice(low))
+    return dataclasses.replace(XpbdParams(), **values)
+
+
+def load_calibration(path: str | Path) -> dict[str, XpbdParams]:
+    """{category: XpbdParams} of a ``medor-calibrate-xpbd`` file; a bad file or field raises
+    ValueError naming both."""
+    path = Path(path)
+    try:
+        document = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as error:
+        raise ValueError(f"xpbd_params_file {path}: cannot read it: {error}") from None
+    if not isinstance(document, dict) or not isinstance(document.get("categories"), dict):
+        raise ValueError(f"xpbd_params_file {path}: field 'categories' (a mapping) is missing")
+    known = {f.name: f.type for f in dataclasses.fields(XpbdParams)}
+    table = {}
+    for category, section in document["categories"].items():
+        params = (section or {}).get("params")
+        if not isinstance(params, dict):
+            raise ValueError(f"xpbd_params_file {path}: field 'categories.{category}.params' is missing")
+        for name, value in params.items():
+            if name not in known:
+                raise ValueError(f"xpbd_params_file {path}: field 'categories.{category}.params.{name}' is not an "
+                                 f"XPBD parameter ({', '.join(known)})")
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not np.isfinite(value) or value < 0:
+                raise ValueError(f"xpbd_params_file {path}: field 'categories.{category}.params.{name}' must be a "
+                                 f"non-negative number, got {value!r}")
+        try:
+            table[category] = dataclasses.replace(XpbdParams(), **{k: (int(v) if k in ("iterations", "substeps")
+                                                                       else float(v)) for k, v in params.items()})
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"xpbd_params_file {path}: field 'categories.{category}.params': {error}") from None
+    return table
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from tqdm import tqdm
+
+    from medor_core.dataset import read_dataset
+    from medor_dynamics.train import TrainConfig, records_of, split_records, validation_error
+    from medor_dynamics.xpbd import XpbdModel
+
+    parser = argparse.ArgumentParser(prog="medor-calibrate-xpbd", description=__doc__.splitlines()[0])
+    parser.add_argument("--data", required=True, help="a medor-collect directory")
+    parser.add_argument("--out", required=True, help="the YAML file to write")
+    parser.add_argument("--trials", type=int, default=40, help="random-search trials per category (trial 0: defaults)")
+    parser.add_argument("--train-actions", type=int, default=60, help="training pick-and-places scored per trial")
+    parser.add_argument("--categories", nargs="*", help="default: every category in the data")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--torch-threads", type=int, default=1)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.torch_threads)
+    by_category: dict[str, list] = {}
+    for trajectory in read_dataset(args.data):
+        by_category.setdefault(trajectory.category, []).append(trajectory)
+    categories = args.categories or sorted(by_category)
+    missing = [c for c in categories if c not in by_category]
+    if missing:
+        parser.error(f"--categories: {missing} have no trajectories in {args.data} (it has {sorted(by_category)})")
+    document = {"data": str(args.data), "trials": args.trials, "train_actions": args.train_actions,
+                "seed": args.seed, "categories": {}}
+    for category in categories:
+        held_out, training = split_records(records_of(by_category[category]), TrainConfig.validation_fraction)
+        rng = np.random.default_rng([args.seed, len(category)])
+        subset = _action_subset(training, args.train_actions, rng)
+        trials = [XpbdParams()] + [draw_params(rng) for _ in range(args.trials - 1)]
+        errors = []
+        start = time.perf_counter()
+        for params in tqdm(trials, desc=f"{category}: XPBD trials", unit="trial"):
+            errors.append(validation_error(XpbdModel(params), subset)[0])
+        best = trials[int(np.argmin(errors))]
+        calibrated, still = validation_error(XpbdModel(best), held_out)
+        default, _ = validation_error(XpbdModel(), held_out)
+        actions = sum(len(r.actions) for r in held_out)
+        document["categories"][category] = {
+            "params": {name: getattr(best, name) for name in FITTED_FIELDS},
+            "held_out_error_mm": round(1000 * calibrated, 1), "defaults_held_out_error_mm": round(1000 * default, 1),
+            "no_motion_held_out_mm": round(1000 * still, 1), "held_out_actions": actions,
+            "train_error_mm": round(1000 * min(errors), 1), "defaults_train_error_mm": round(1000 * errors[0], 1),
+            "search_s": round(time.perf_counter() - start, 1)}
+        print(f"{category}: held-out final mean vertex error {1000 * calibrated:.1f} mm calibrated, "
+              f"{1000 * default:.1f} mm defaults, {1000 * still:.1f} mm no motion ({actions} actions); "
+              f"params {document['categories'][category]['params']}", flush=True)
+        _write_atomically(Path(args.out), "# medor-calibrate-xpbd output: XPBD parameters per category, fitted to "
+                          "recorded simulator motion\n" + yaml.safe_dump(document, sort_keys=False))
+    return 0
+
+
+def _action_subset(records: list, count: int, rng: np.random.Generator) -> list:
+    """Records holding ``count`` actions drawn without replacement from ``records`` (all when fewer)."""
+    from medor_dynamics.train import MeshRecord
+
+    pairs = [(r, a) for r in records for a in r.actions]
+    chosen = rng.choice(len(pairs), size=min(count, len(pairs)), replace=False)
+    return [MeshRecord(pairs[i][0].faces, pairs[i][0].rest, [pairs[i][1]]) for i in sorted(chosen)]
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,81 @@
+"""XPBD calibration on real collected data: the search never does worse than the defaults on what it
+fits, its file round-trips into per-category models, and a bad file fails naming file and field."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from medor_core.canonical import lying_pose
+from medor_core.types import ClothMesh, RolloutRequest
+from medor_dynamics.calibrate import FITTED_FIELDS, load_calibration, main
+from medor_dynamics.predictor import CategoryModels, RolloutPredictor, make_model
+from medor_dynamics.xpbd import XpbdModel, XpbdParams
+from medor_sim_bridge.collect import CollectConfig, collect
+from medor_sim_bridge.garments import downsample, make_garment
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def calibration(tmp_path_factory):
+    data = tmp_path_factory.mktemp("xpbd-data")
+    collect(data, CollectConfig(categories=("Trousers",), trajectories=3, length=2, shard_size=3, resolution=0.03,
+                                image_size=24, move_steps=20, settle_steps=10, num_random_actions=1), progress=False)
+    out = data / "xpbd_calibrated.yaml"
+    assert main(["--data", str(data), "--out", str(out), "--trials", "4", "--train-actions", "3"]) == 0
+    return out
+
+
+def test_the_calibration_file_holds_the_best_trial_and_its_errors(calibration):
+    document = yaml.safe_load(calibration.read_text())
+    section = document["categories"]["Trousers"]
+    assert set(section["params"]) == set(FITTED_FIELDS)
+    assert section["train_error_mm"] <= section["defaults_train_error_mm"]  # trial 0 is the defaults
+    assert 0 < section["held_out_error_mm"] and 0 < section["no_motion_held_out_mm"]
+    assert section["held_out_actions"] == 2
+
+
+def test_the_predictor_uses_a_category_s_fitted_parameters_and_the_defaults_for_others(calibration):
+    fitted = load_calibration(calibration)["Trousers"]
+    model = make_model("xpbd", xpbd_params_file=str(calibration))
+    assert isinstance(model, CategoryModels) and model.for_category("Trousers").params == fitted
+    assert model.for_category("Shirt").params == XpbdParams()
+    planning = downsample(make_garment("Trousers", 0, 0.03))
+    picks = lying_pose(planning.rest_positions)[[0, 5]]
+    places = picks + [0.08, 0.0, 0.05]
+
+    def predicted(category: str, predictor: RolloutPredictor) -> np.ndarray:
+        mesh = ClothMesh(positions=lying_pose(planning.rest_positions), faces=planning.faces,
+                         rest_positions=planning.rest_positions, category=category)
+        request = RolloutRequest(mesh=mesh, picks=picks, places=places, pick_vertices=np.array([0, 5]))
+        return predictor(request).final_positions
+
+    calibrated, defaults = RolloutPredictor(model), RolloutPredictor(XpbdModel())
+    np.testing.assert_allclose(predicted("Shirt", calibrated), predicted("Shirt", defaults))
+    if fitted != XpbdParams():
+        assert not np.allclose(predicted("Trousers", calibrated), predicted("Trousers", defaults))
+    np.testing.assert_allclose(predicted("Trousers", calibrated),
+                               predicted("Trousers", RolloutPredictor(XpbdModel(fitted))))
+
+
+def test_a_bad_calibration_file_fails_naming_the_file_and_the_field(tmp_path, calibration):
+    document = yaml.safe_load(calibration.read_text())
+    document["categories"]["Trousers"]["params"]["friction"] = "high"
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(document))
+    with pytest.raises(ValueError, match=r"bad\.yaml.*categories\.Trousers\.params\.friction"):
+        make_model("xpbd", xpbd_params_file=str(bad))
+    document["categories"]["Trousers"]["params"] = {"stiffness": 1.0}
+    bad.write_text(yaml.safe_dump(document))
+    with pytest.raises(ValueError, match=r"categories\.Trousers\.params\.stiffness"):
+        load_calibration(bad)
+    with pytest.raises(ValueError, match="only model 'xpbd'"):
+        make_model("gnn", "model.pt", xpbd_params_file=str(calibration))
+    with pytest.raises(ValueError, match="no_such.yaml"):
+        make_model("xpbd", xpbd_params_file="no_such.yaml")
+    assert dataclasses.asdict(load_calibration(calibration)["Trousers"]).keys() == dataclasses.asdict(XpbdParams()).keys()
