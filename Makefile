@@ -17,6 +17,12 @@ DYNAMICS_RUN := runs/dynamics-cpu
 DYNAMICS_TRAJECTORIES ?= 60
 DYNAMICS_EPOCHS ?= 12
 
+# Per-category XPBD parameters (src/medor_dynamics/config/xpbd_calibrated.yaml), fitted to recorded
+# simulator motion of training garments (seed 0; the evaluation's test garments are never used):
+# collects the data (resumable) and runs the random search.
+XPBD_DATA := data/collect-s0
+XPBD_TRIALS ?= 40
+
 # A CPU-sized perception model of one category (models in src/medor_perception/models, model cards
 # beside them): regenerates its data (training garments seed 0, evaluation garments seed 1, never
 # trained on) and trains from scratch; resumable. Usage: make perception-model CATEGORY=Shirt
@@ -34,7 +40,7 @@ PERCEPTION_EVAL_DATA := data/perception-eval/$(CATEGORY_LOWER)
 PERCEPTION_RUN := runs/perception/$(CATEGORY_LOWER)
 PERCEPTION_MODELS := src/medor_perception/models
 
-.PHONY: setup demo sim-demo test lock clean dynamics-model perception-model
+.PHONY: setup demo sim-demo test lock clean dynamics-model perception-model xpbd-calibration
 setup: $(STAMPS)/packages
 
 $(STAMPS)/venv: tools/check_prereqs.sh
@@ -71,6 +77,10 @@ dynamics-model: setup
 	$(VENV)/bin/medor-collect --out $(DYNAMICS_DATA) --categories Trousers --trajectories $(DYNAMICS_TRAJECTORIES) --workers 2 --seed 0
 	$(VENV)/bin/medor-train-dynamics --data $(DYNAMICS_DATA) --out $(DYNAMICS_RUN) --model cpu --epochs $(DYNAMICS_EPOCHS) --learning-rate 3e-4 --noise-std 3e-3 --seed 0 --threads 2
 	mkdir -p models && cp $(DYNAMICS_RUN)/model.pt models/gnn_cpu.pt && cp $(DYNAMICS_RUN)/metrics.json models/gnn_cpu_metrics.json && cp $(DYNAMICS_RUN)/loss.png models/gnn_cpu_loss.png
+
+xpbd-calibration: setup
+	$(VENV)/bin/medor-collect --out $(XPBD_DATA) --categories Shirt Trousers --trajectories 120 --length 5 --workers 2 --seed 0
+	$(VENV)/bin/medor-calibrate-xpbd --data $(XPBD_DATA) --trials $(XPBD_TRIALS) --train-actions 60 --out src/medor_dynamics/config/xpbd_calibrated.yaml
 
 perception-model: setup
 	$(VENV)/bin/medor-collect --out $(PERCEPTION_DATA) --categories $(CATEGORY) --trajectories $(PERCEPTION_TRAJECTORIES) --workers 2 --seed 0

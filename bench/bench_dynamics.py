@@ -28,6 +28,7 @@ from medor_core.camera import PinholeCamera
 from medor_core.types import ClothMesh
 from medor_dynamics.gnn import CONFIGS, GnnDynamics, load_checkpoint
 from medor_dynamics.rollout import RolloutConfig, predict, warm_up
+from medor_dynamics.predictor import make_model
 from medor_dynamics.xpbd import XpbdModel
 from medor_planner.planner import PlannerConfig, plan
 from medor_planner.sampler import SamplerConfig
@@ -57,16 +58,22 @@ def main() -> None:
     parser.add_argument("--chunk-size", type=int, default=RolloutConfig.chunk_size, help="candidates per batch")
     parser.add_argument("--data", help="medor-collect directory for the prediction-error comparison")
     parser.add_argument("--checkpoint", help="GNN model.pt for the prediction-error comparison")
+    parser.add_argument("--xpbd-params-file", default="",
+                        help="medor-calibrate-xpbd output: time XPBD with its Trousers parameters (their held-out "
+                             "errors are in the file)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     mesh = planning_mesh("Trousers", 0)
+    calibrated = make_model("xpbd", xpbd_params_file=args.xpbd_params_file) if args.xpbd_params_file else None
+    xpbd = calibrated.for_category("Trousers") if calibrated is not None else XpbdModel()
     camera = PinholeCamera.top_down()
     print(f"planning mesh: {mesh.num_vertices} vertices, {mesh.num_faces} faces; torch threads {args.threads}; "
+          f"XPBD {'calibrated (Trousers)' if calibrated is not None else 'defaults'}; "
           f"GNN config {args.gnn_config}{', compiled' if args.compile else ''}; chunk size {args.chunk_size}")
     print("| model | device | dtype | K | rollouts s | decision s |\n|---|---|---|---|---|---|")
     for device in args.devices:
         for name in args.models:
-            model = XpbdModel() if name == "xpbd" else GnnDynamics(CONFIGS[args.gnn_config]).eval().to(device)
+            model = xpbd if name == "xpbd" else GnnDynamics(CONFIGS[args.gnn_config]).eval().to(device)
             if name == "gnn" and args.compile:
                 model.enable_compile()
             for dtype in args.dtypes:

@@ -1,7 +1,7 @@
 """Probe: what one pick-and-place can do from saved test states, measured in the simulator.
 
 For each chosen flattening test state, ``--candidates`` actions drawn by the planner's sampler
-(``--pick-strategies``, ``--place-redraws``) from the ground-truth planning mesh are executed in the
+(``--pick-strategies``) from the ground-truth planning mesh are executed in the
 simulator from that state (``SimulatedRollouts``: a freshly loaded world per candidate, the
 executor's refusals and undos mirrored) and scored with the evaluation's coverage (projected area of
 the dense sim mesh) as NI = (C_1 - C_0) / (C_max - C_0). Per variant it prints the mean NI, the
@@ -75,7 +75,6 @@ def main() -> None:
     parser.add_argument("--indices", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--candidates", type=int, default=40)
     parser.add_argument("--pick-strategies", nargs="+", default=list(PICK_STRATEGIES), choices=PICK_STRATEGIES)
-    parser.add_argument("--place-redraws", type=int, default=0)
     parser.add_argument("--distance", type=float, nargs=2, default=SamplerConfig.distance_range, metavar=("MIN", "MAX"))
     parser.add_argument("--mujoco", nargs="*", default=[], metavar="NAME=VALUE")
     parser.add_argument("--regenerate", action="store_true", help="make the test states again under the overrides")
@@ -103,7 +102,7 @@ def main() -> None:
     with tqdm(total=len(args.pick_strategies) * len(args.indices), desc="states", unit="state") as bar:
         for strategy in args.pick_strategies:
             sampler = SamplerConfig(num_candidates=args.candidates, include_noop=False, pick_strategy=strategy,
-                                    place_redraws=args.place_redraws, distance_range=tuple(args.distance))
+                                    distance_range=tuple(args.distance))
             for index in args.indices:
                 rng = np.random.default_rng([args.seed, index])
                 results[(strategy, index)] = probe_state(session, rollouts, index, states[index].coverage_max,
@@ -113,7 +112,7 @@ def main() -> None:
     rollouts.close()
     print(f"{states[0].category}, states {args.indices}, {args.candidates} candidates each, mujoco {overrides or 'defaults'}"
           f"{' (states regenerated)' if args.regenerate else ''}, "
-          f"place redraws {args.place_redraws}, distance {args.distance}; {time.perf_counter() - start:.0f} s")
+          f"distance {args.distance}; {time.perf_counter() - start:.0f} s")
     print("| pick | mean NI | improves | best NI | best-5 mean |")
     print("|---|---|---|---|---|")
     for strategy in args.pick_strategies:

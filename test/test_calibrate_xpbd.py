@@ -13,7 +13,13 @@ import yaml
 from medor_core.canonical import lying_pose
 from medor_core.types import ClothMesh, RolloutRequest
 from medor_dynamics.calibrate import FITTED_FIELDS, load_calibration, main
-from medor_dynamics.predictor import CategoryModels, RolloutPredictor, make_model
+from medor_dynamics.predictor import (
+    XPBD_CALIBRATION,
+    CategoryModels,
+    RolloutPredictor,
+    make_model,
+    resolve_xpbd_params_file,
+)
 from medor_dynamics.xpbd import XpbdModel, XpbdParams
 from medor_sim_bridge.collect import CollectConfig, collect
 from medor_sim_bridge.garments import downsample, make_garment
@@ -38,6 +44,18 @@ def test_the_calibration_file_holds_the_best_trial_and_its_errors(calibration):
     assert section["train_error_mm"] <= section["defaults_train_error_mm"]  # trial 0 is the defaults
     assert 0 < section["held_out_error_mm"] and 0 < section["no_motion_held_out_mm"]
     assert section["held_out_actions"] == 2
+    best = XpbdParams(**{**dataclasses.asdict(XpbdParams()), **section["best_trial_params"]})
+    if section["kept_defaults"]:  # the best trial did not beat the defaults by 5% on the held-out actions
+        assert section["params"] == {name: getattr(XpbdParams(), name) for name in FITTED_FIELDS}
+        assert section["held_out_error_mm"] > 0.95 * section["defaults_held_out_error_mm"] - 0.1
+    else:
+        assert section["params"] == {name: getattr(best, name) for name in FITTED_FIELDS}
+        assert section["held_out_error_mm"] <= 0.95 * section["defaults_held_out_error_mm"] + 0.1
+
+
+def test_the_shipped_calibration_loads_and_names_its_categories():
+    table = load_calibration(resolve_xpbd_params_file(XPBD_CALIBRATION))
+    assert {"Shirt", "Trousers"} <= set(table)
 
 
 def test_the_predictor_uses_a_category_s_fitted_parameters_and_the_defaults_for_others(calibration):
@@ -74,8 +92,6 @@ def test_a_bad_calibration_file_fails_naming_the_file_and_the_field(tmp_path, ca
     bad.write_text(yaml.safe_dump(document))
     with pytest.raises(ValueError, match=r"categories\.Trousers\.params\.stiffness"):
         load_calibration(bad)
-    with pytest.raises(ValueError, match="only model 'xpbd'"):
-        make_model("gnn", "model.pt", xpbd_params_file=str(calibration))
     with pytest.raises(ValueError, match="no_such.yaml"):
         make_model("xpbd", xpbd_params_file="no_such.yaml")
     assert dataclasses.asdict(load_calibration(calibration)["Trousers"]).keys() == dataclasses.asdict(XpbdParams()).keys()

@@ -34,7 +34,8 @@ def test_sampled_picks_are_visible_vertices_and_places_follow_the_reference_dist
     visibility = np.ones(sheet.num_vertices, bool)
     visibility[::3] = False
     mesh = ClothMesh(positions=sheet.positions, faces=sheet.faces, visibility=visibility)
-    candidates = sample_actions(mesh, CAMERA, np.random.default_rng(0), SamplerConfig(num_candidates=400))
+    candidates = sample_actions(mesh, CAMERA, np.random.default_rng(0), SamplerConfig(num_candidates=400,
+                                                                                      pick_strategy="bbox"))
     assert len(candidates.picks) == 401 and candidates.has_noop
     assert visibility[candidates.pick_vertices].all()
     np.testing.assert_array_equal(candidates.picks, mesh.positions[candidates.pick_vertices])
@@ -66,21 +67,6 @@ def test_corner_picks_gather_at_the_corners_of_the_silhouette_and_stay_visible_v
     # Harris corners take 90% of the picks there
     bbox, at_corners = share_near_corners("bbox"), share_near_corners("corners")
     assert bbox < 0.3 and at_corners > 0.8, (bbox, at_corners)
-
-
-def test_places_outside_the_workspace_are_redrawn_before_they_are_clipped():
-    sheet = flat_sheet(9, 0.16)
-    near_edge = ClothMesh(positions=sheet.positions + [0.2, 0.0, 0.0], faces=sheet.faces)
-    limit = SamplerConfig.workspace_half_extent
-
-    def on_the_edge(redraws: int) -> float:
-        config = SamplerConfig(num_candidates=400, include_noop=False, place_redraws=redraws)
-        places = sample_actions(near_edge, CAMERA, np.random.default_rng(4), config).places
-        assert (np.abs(places[:, :2]) <= limit + 1e-12).all()
-        return float(np.isclose(places[:, 0], limit).mean())
-
-    assert on_the_edge(0) > 0.2  # clipped: piled up on the edge
-    assert on_the_edge(20) < 0.01
 
 
 def test_an_unknown_pick_strategy_is_refused():

@@ -4,7 +4,8 @@ dynamics_node:
   ros__parameters:
     model: xpbd          # xpbd (no weights) | gnn
     checkpoint: ""       # model.pt of medor-train-dynamics, for model gnn
-    xpbd_params_file: "" # model xpbd: medor-calibrate-xpbd output (path, or a file name of share/medor_dynamics/config)
+    xpbd_params_file: xpbd_calibrated.yaml  # model xpbd: medor-calibrate-xpbd output (a path, or a file
+                         # name of share/medor_dynamics/config); "": XpbdParams defaults
     device: cpu          # cpu | cuda
     dtype: float32       # float32 | bfloat16 | float64
     chunk_size: 512

@@ -6,7 +6,10 @@ splits them (the first ``validation_fraction`` held out), and a seeded random se
 current defaults) minimises the final mean vertex error of up to ``--train-actions`` recorded
 pick-and-places of the training split (``medor_dynamics.train.validation_error``: each action
 rolled out from its recorded start with its recorded picker path). The best trial is then scored
-on the held-out split, next to the defaults and "no motion". The result is one YAML file
+on the held-out split, next to the defaults and "no motion"; unless it beats the defaults there by
+``--min-gain`` (5%: smaller gains are within what a different split moves), the category keeps the
+defaults (``kept_defaults: true``), so the choice rests on the held-out recordings alone, never on
+evaluation states. The result is one YAML file
 (written atomically), one section per category with the parameters and those three errors;
 dynamics_node and the in-process planner read it through their ``xpbd_params_file`` parameter
 and use a category's section for meshes of that category (the defaults for the others).
@@ -102,6 +105,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--trials", type=int, default=40, help="random-search trials per category (trial 0: defaults)")
     parser.add_argument("--train-actions", type=int, default=60, help="training pick-and-places scored per trial")
     parser.add_argument("--categories", nargs="*", help="default: every category in the data")
+    parser.add_argument("--min-gain", type=float, default=0.05,
+                        help="keep the defaults unless the best trial's held-out error is this share lower")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--torch-threads", type=int, default=1)
     args = parser.parse_args(argv)
@@ -114,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     if missing:
         parser.error(f"--categories: {missing} have no trajectories in {args.data} (it has {sorted(by_category)})")
     document = {"data": str(args.data), "trials": args.trials, "train_actions": args.train_actions,
-                "seed": args.seed, "categories": {}}
+                "min_gain": args.min_gain, "seed": args.seed, "categories": {}}
     for category in categories:
         held_out, training = split_records(records_of(by_category[category]), TrainConfig.validation_fraction)
         rng = np.random.default_rng([args.seed, len(category)])
@@ -127,16 +132,21 @@ def main(argv: list[str] | None = None) -> int:
         best = trials[int(np.argmin(errors))]
         calibrated, still = validation_error(XpbdModel(best), held_out)
         default, _ = validation_error(XpbdModel(), held_out)
+        kept_defaults = calibrated > (1.0 - args.min_gain) * default
+        chosen = XpbdParams() if kept_defaults else best
         actions = sum(len(r.actions) for r in held_out)
         document["categories"][category] = {
-            "params": {name: getattr(best, name) for name in FITTED_FIELDS},
+            "params": {name: getattr(chosen, name) for name in FITTED_FIELDS},
+            "kept_defaults": bool(kept_defaults),
+            "best_trial_params": {name: getattr(best, name) for name in FITTED_FIELDS},
             "held_out_error_mm": round(1000 * calibrated, 1), "defaults_held_out_error_mm": round(1000 * default, 1),
             "no_motion_held_out_mm": round(1000 * still, 1), "held_out_actions": actions,
             "train_error_mm": round(1000 * min(errors), 1), "defaults_train_error_mm": round(1000 * errors[0], 1),
             "search_s": round(time.perf_counter() - start, 1)}
-        print(f"{category}: held-out final mean vertex error {1000 * calibrated:.1f} mm calibrated, "
-              f"{1000 * default:.1f} mm defaults, {1000 * still:.1f} mm no motion ({actions} actions); "
-              f"params {document['categories'][category]['params']}", flush=True)
+        print(f"{category}: held-out final mean vertex error {1000 * calibrated:.1f} mm best trial, "
+              f"{1000 * default:.1f} mm defaults, {1000 * still:.1f} mm no motion ({actions} actions): "
+              + ("defaults kept (gain below --min-gain)" if kept_defaults else
+                 f"params {document['categories'][category]['params']}"), flush=True)
         _write_atomically(Path(args.out), "# medor-calibrate-xpbd output: XPBD parameters per category, fitted to "
                           "recorded simulator motion\n" + yaml.safe_dump(document, sort_keys=False))
     return 0

@@ -30,15 +30,15 @@ from medor_core.parameters import ParameterSpec, declare_parameters, refuse_unap
 from medor_core.topics import DYNAMICS_HEARTBEAT_TOPIC, PREDICT_ROLLOUTS_SERVICE
 from medor_core.types import InvalidDataError
 from medor_core.worker import Worker, await_job
-from medor_dynamics.predictor import MODELS, PredictorLimits, RolloutPredictor, make_model
+from medor_dynamics.predictor import MODELS, XPBD_CALIBRATION, PredictorLimits, RolloutPredictor, make_model
 from medor_dynamics.rollout import DEFAULT_PULL_STEPS, DEFAULT_SETTLE_STEPS, RolloutConfig
 
 _LIMITS = PredictorLimits()
 PARAMETERS = [
     ParameterSpec("model", "xpbd", "dynamics model: xpbd (no weights) or gnn", choices=MODELS),
     ParameterSpec("checkpoint", "", "model.pt of medor-train-dynamics, for model gnn"),
-    ParameterSpec("xpbd_params_file", "", "model xpbd: per-category parameters of medor-calibrate-xpbd (a path, or "
-                  "a file name of share/medor_dynamics/config such as xpbd_calibrated.yaml); empty: the defaults"),
+    ParameterSpec("xpbd_params_file", XPBD_CALIBRATION, "model xpbd: per-category parameters of "
+                  "medor-calibrate-xpbd (a path, or a file name of share/medor_dynamics/config); empty: the defaults"),
     ParameterSpec("device", "cpu", "torch device", choices=("cpu", "cuda")),
     ParameterSpec("dtype", "float32", "rollout dtype", choices=("float32", "bfloat16", "float64")),
     ParameterSpec("chunk_size", 512, "candidates rolled out together", low=1, high=4096),

@@ -22,6 +22,8 @@ from medor_dynamics.rollout import RolloutConfig, predict, warm_up
 from medor_dynamics.xpbd import XpbdModel
 
 MODELS = ("xpbd", "gnn")
+#: The shipped ``medor-calibrate-xpbd`` file (share/medor_dynamics/config), the nodes' default.
+XPBD_CALIBRATION = "xpbd_calibrated.yaml"
 
 
 class CategoryModels:
@@ -51,8 +53,9 @@ def resolve_xpbd_params_file(value: str) -> Path:
 
 def make_model(kind: str, checkpoint: str = "", device: str = "cpu", compile: bool = False,
                xpbd_params_file: str = ""):
-    """``xpbd_params_file`` (model xpbd): a ``medor-calibrate-xpbd`` file; its categories get their
-    fitted parameters (a ``CategoryModels``). A bad file fails here, naming the file and field."""
+    """``xpbd_params_file`` (model xpbd; other models ignore it): a ``medor-calibrate-xpbd`` file; its
+    categories get their fitted parameters (a ``CategoryModels``). A bad file fails here, naming the
+    file and field."""
     if kind == "xpbd":
         if compile:
             raise ValueError("compile: only model 'gnn' is compiled; use compile false with 'xpbd'")
@@ -62,8 +65,6 @@ def make_model(kind: str, checkpoint: str = "", device: str = "cpu", compile: bo
             table = load_calibration(resolve_xpbd_params_file(xpbd_params_file))
             return CategoryModels(XpbdModel(), {category: XpbdModel(params) for category, params in table.items()})
         return XpbdModel()
-    if xpbd_params_file:
-        raise ValueError("xpbd_params_file: only model 'xpbd' reads it; leave it empty with 'gnn'")
     if kind == "gnn":
         if not checkpoint:
             raise ValueError("model 'gnn' needs the checkpoint parameter (a model.pt of medor-train-dynamics)")

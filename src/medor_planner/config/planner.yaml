@@ -8,14 +8,13 @@ planner_node:
     num_candidates: 500          # paper: 500 + a no-op (may change at run time)
     seed: 0
     include_noop: true           # the paper adds a no-op; the Random baseline does not
-    pick_strategy: bbox          # bbox (reference code) | corners (Harris corners of the silhouette, as the data)
-    place_redraws: 0             # redraw a place outside the workspace this often before clipping it
+    pick_strategy: corners       # corners (Harris corners of the silhouette, as the data) | bbox (reference code)
     rollouts_service: /medor/predict_rollouts   # /sim/predict_rollouts: the simulator itself (a ceiling)
     method: medor                # carried by goals and /medor/decision
     in_process: false            # true: run the rollout engine here instead of calling dynamics_node
     model: xpbd                  # in-process model: xpbd | gnn
     checkpoint: ""
-    xpbd_params_file: ""         # in-process xpbd: medor-calibrate-xpbd output (as dynamics_node)
+    xpbd_params_file: xpbd_calibrated.yaml  # in-process xpbd: medor-calibrate-xpbd output (as dynamics_node)
     torch_threads: 1
     rollouts_timeout_s: 120.0
     goal_timeout_s: 300.0        # give up on a goal that has heard nothing (response, feedback, result) this long

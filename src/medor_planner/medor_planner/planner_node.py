@@ -75,19 +75,17 @@ PARAMETERS = [
     ParameterSpec("flattening_reward", "discs", "flattening reward: discs (paper: a disc per vertex) or area (the "
                   "area of the predicted mesh's triangles, the evaluation's metric)", choices=("discs", "area")),
     ParameterSpec("include_noop", True, "add the no-op to the candidates (the paper does; Random does not)"),
-    ParameterSpec("pick_strategy", "bbox", "picks: bbox (reference code: uniform in the projected bounding box) or "
-                  "corners (Harris corners of the mesh's silhouette 90% of the time, as the data collection)",
-                  choices=PICK_STRATEGIES),
-    ParameterSpec("place_redraws", 0, "redraws of a place outside the workspace before it is clipped (0: clip)",
-                  low=0, high=100),
+    ParameterSpec("pick_strategy", SamplerConfig.pick_strategy, "picks: corners (Harris corners of the mesh's "
+                  "silhouette 90% of the time, as the data collection) or bbox (reference code: uniform in the "
+                  "projected bounding box)", choices=PICK_STRATEGIES),
     ParameterSpec("rollouts_service", PREDICT_ROLLOUTS_SERVICE,
                   "the dynamics service: /medor/predict_rollouts, or /sim/predict_rollouts (the simulator: a ceiling)"),
     ParameterSpec("method", "medor", "method name carried by goals and decisions (medor, oracle, vcd, ...)"),
     ParameterSpec("in_process", False, "run the rollout engine in this process instead of calling dynamics_node"),
     ParameterSpec("model", "xpbd", "in-process model", choices=("xpbd", "gnn")),
     ParameterSpec("checkpoint", "", "in-process gnn checkpoint"),
-    ParameterSpec("xpbd_params_file", "", "in-process xpbd: per-category parameters of medor-calibrate-xpbd (as "
-                  "dynamics_node's)"),
+    ParameterSpec("xpbd_params_file", "xpbd_calibrated.yaml", "in-process xpbd: per-category parameters of "
+                  "medor-calibrate-xpbd (as dynamics_node's; empty: the defaults)"),
     ParameterSpec("torch_threads", 1, "torch CPU threads of the in-process model", low=1, high=256),
     ParameterSpec("rollouts_timeout_s", 120.0, "give up on a dynamics answer after this long", low=0.1, high=3600.0,
                   read_only=False),
@@ -153,8 +151,7 @@ class PlannerNode(Node):
     def loop_config(values: dict) -> LoopConfig:
         planner = PlannerConfig(task=values["task"], sampler=SamplerConfig(num_candidates=values["num_candidates"],
                                                                            include_noop=values["include_noop"],
-                                                                           pick_strategy=values["pick_strategy"],
-                                                                           place_redraws=values["place_redraws"]),
+                                                                           pick_strategy=values["pick_strategy"]),
                                 flattening_reward=values["flattening_reward"])
         limits = MeshLimits(max_vertices=values["max_vertices"], max_abs_coordinate=values["max_abs_coordinate"])
         return LoopConfig(planner=planner, limits=limits, rollouts_timeout_s=values["rollouts_timeout_s"],

@@ -1,6 +1,8 @@
 """Random-shooting action sampler (DESIGN.md section 9, MEDOR reference code).
 
-Pick, ``pick_strategy``:
+Pick, ``pick_strategy`` (default ``"corners"``: on 10 unseen flattening states each, the Oracle's
+NI after 3 actions 0.15 against bbox's 0.09 on Shirt, 0.25 against 0.27 on Trousers, within the
+spread; README "Dynamics and planner"):
 
 - ``"bbox"`` (reference code): a pixel drawn uniformly in the bounding box of the mesh's projection,
   expanded by ``bbox_margin_px`` pixels of a ``margin_reference_width``-pixel image (30 px of a
@@ -11,10 +13,10 @@ Pick, ``pick_strategy``:
   rendered depth (meshes without faces fall back to ``"bbox"``);
 
 then mapped to the nearest VISIBLE vertex. Place: a direction with x, y ~ U(-0.5, 0.5) and vertical
-z ~ U(0, 0.5), normalised, times a distance ~ U[0.05, 0.2] m. A place outside the workspace (which
-the executor would reject) is redrawn up to ``place_redraws`` times with a new direction and
-distance, then clipped into it (``place_redraws`` 0: clipped at once, the old behaviour, which piles
-clipped places on the workspace edge). A no-op (place = pick) is appended when ``include_noop``.
+z ~ U(0, 0.5), normalised, times a distance ~ U[0.05, 0.2] m. Places are clipped into the workspace,
+which the executor would otherwise reject (redrawing them instead, up to 20 times, did not help: best
+of 30 simulated candidates on 5 Trousers states NI +0.26 against +0.29 clipped). A no-op (place =
+pick) is appended when ``include_noop``.
 """
 
 from __future__ import annotations
@@ -36,13 +38,12 @@ PICK_STRATEGIES = ("bbox", "corners")
 class SamplerConfig:
     num_candidates: int = 500  # paper
     include_noop: bool = True
-    pick_strategy: str = "bbox"
+    pick_strategy: str = "corners"  # measured: README "Dynamics and planner"
     corner_probability: float = 0.9  # "corners": share of picks at Harris corners (data collection)
     bbox_margin_px: float = 30.0
     margin_reference_width: int = 720
     distance_range: tuple[float, float] = (0.05, 0.2)  # m
-    place_redraws: int = 0  # redraws of a place outside the workspace before clipping it
-    workspace_half_extent: float = WORKSPACE_HALF_EXTENT_M  # places are kept in the workspace
+    workspace_half_extent: float = WORKSPACE_HALF_EXTENT_M  # places are clipped into the workspace
 
     def __post_init__(self) -> None:
         if self.pick_strategy not in PICK_STRATEGIES:
@@ -118,13 +119,7 @@ def sample_actions(mesh: ClothMesh, camera: PinholeCamera, rng: np.random.Genera
     nearest = candidates[np.argmin(((points[:, None, :] - positions[None, candidates]) ** 2).sum(-1), axis=1)]
     picks = positions[nearest]
     places = picks + _offsets(rng, k, config)
-    limit = config.workspace_half_extent
-    for _ in range(config.place_redraws):
-        outside = np.flatnonzero(np.abs(places[:, :2]).max(axis=1) > limit)
-        if not len(outside):
-            break
-        places[outside] = picks[outside] + _offsets(rng, len(outside), config)
-    places[:, :2] = np.clip(places[:, :2], -limit, limit)
+    places[:, :2] = np.clip(places[:, :2], -config.workspace_half_extent, config.workspace_half_extent)
     if config.include_noop:
         picks = np.vstack([picks, positions[candidates[0]]])
         places = np.vstack([places, positions[candidates[0]]])

@@ -87,7 +87,15 @@ def flattened_pose(world: ClothWorld, garment: Garment, params: EpisodeParams, y
 
 
 def folded_in_half(world: ClothWorld, flat: np.ndarray, settle_s: float = 0.3) -> np.ndarray:
-    """The flat pose folded about x = its centre: the right half laid over the left, then settled."""
+    """The flat pose folded about x = its centre: the right half laid over the left, then settled.
+
+    The right half is mirrored (x -> -x, lifted 8 mm), not turned over: right for a single-layer
+    sheet, but a two-layer garment's layers then pass through each other at the fold and stay
+    interlocked: pulling the top half's far corner back to its flat place, 8 cm up, gave NI -0.03 on
+    a Shirt and 0.00 on Trousers, +0.60 on the sheet; after a fold made by the primitive itself the
+    pull (5 cm up) gives +0.73 (Shirt) and +0.71 (Trousers). Turning the half over instead (z
+    mirrored too) stretches the fold's edges past the divergence limit on garments whose flattened
+    pose keeps 3-5 cm bulges. Garment episodes use ``drop`` or ``random``."""
     folded = np.asarray(flat, np.float64).copy()
     centre = (folded[:, 0].max() + folded[:, 0].min()) / 2
     right = folded[:, 0] > centre

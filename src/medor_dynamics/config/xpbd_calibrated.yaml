@@ -1,0 +1,49 @@
+# medor-calibrate-xpbd output: XPBD parameters per category, fitted to recorded simulator motion
+data: data/collect-s0
+trials: 40
+train_actions: 60
+min_gain: 0.05
+seed: 0
+categories:
+  Shirt:
+    params:
+      friction: 0.1999403632287005
+      damping: 0.9604302149770005
+      bend_compliance: 0.020260047752795666
+      relaxation: 1.893245866769917
+      iterations: 5
+    kept_defaults: false
+    best_trial_params:
+      friction: 0.1999403632287005
+      damping: 0.9604302149770005
+      bend_compliance: 0.020260047752795666
+      relaxation: 1.893245866769917
+      iterations: 5
+    held_out_error_mm: 33.8
+    defaults_held_out_error_mm: 41.2
+    no_motion_held_out_mm: 82.4
+    held_out_actions: 60
+    train_error_mm: 35.8
+    defaults_train_error_mm: 43.1
+    search_s: 648.8
+  Trousers:
+    params:
+      friction: 0.3
+      damping: 0.95
+      bend_compliance: 0.002
+      relaxation: 1.6
+      iterations: 5
+    kept_defaults: true
+    best_trial_params:
+      friction: 0.17979082662560666
+      damping: 0.9411507783373685
+      bend_compliance: 0.025506416535684844
+      relaxation: 1.8414835466696728
+      iterations: 8
+    held_out_error_mm: 40.3
+    defaults_held_out_error_mm: 40.7
+    no_motion_held_out_mm: 69.5
+    held_out_actions: 30
+    train_error_mm: 36.7
+    defaults_train_error_mm: 46.4
+    search_s: 850.8
