@@ -21,19 +21,16 @@ from medor_dynamics.predictor import (
     resolve_xpbd_params_file,
 )
 from medor_dynamics.xpbd import XpbdModel, XpbdParams
-from medor_sim_bridge.collect import CollectConfig, collect
 from medor_sim_bridge.garments import downsample, make_garment
+from test_train_dynamics import dataset  # noqa: F401 (the fixture: 3 tiny Trousers trajectories)
 
 torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="module")
-def calibration(tmp_path_factory):
-    data = tmp_path_factory.mktemp("xpbd-data")
-    collect(data, CollectConfig(categories=("Trousers",), trajectories=3, length=2, shard_size=3, resolution=0.03,
-                                image_size=24, move_steps=20, settle_steps=10, num_random_actions=1), progress=False)
-    out = data / "xpbd_calibrated.yaml"
-    assert main(["--data", str(data), "--out", str(out), "--trials", "4", "--train-actions", "3"]) == 0
+def calibration(dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("xpbd") / "xpbd_calibrated.yaml"
+    assert main(["--data", str(dataset), "--out", str(out), "--trials", "4", "--train-actions", "3"]) == 0
     return out
 
 

@@ -174,6 +174,12 @@ def package_problems(package_dir: Path, import_scripts: bool = True) -> list[str
         problems.append(f"{name}: setup.py does not install resource/{name} into the ament index")
     if "package.xml" not in installed.get(f"share/{name}", []):
         problems.append(f"{name}: setup.py does not install package.xml into share/{name}")
+    config_dir = package_dir / "config"
+    if config_dir.is_dir():  # nodes find their config through the ament index: all of it must be installed
+        for config_file in sorted(p for p in config_dir.iterdir() if p.is_file()):
+            if f"config/{config_file.name}" not in installed.get(f"share/{name}/config", []):
+                problems.append(f"{name}: setup.py does not install config/{config_file.name} into "
+                                f"share/{name}/config")
     if not (package_dir / name / "__init__.py").is_file():
         problems.append(f"{name}: missing Python package {name}/__init__.py")
     problems.extend(import_problems(package_dir, package))
