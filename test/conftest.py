@@ -49,12 +49,12 @@ def spin_until(executor, condition, timeout: float) -> bool:
     return bool(condition())
 
 
-def stop_process(process: subprocess.Popen) -> str:
-    """Stop a node process with SIGINT (SIGKILL after 15 s); returns what it printed, if piped."""
+def stop_process(process: subprocess.Popen, grace_s: float = 15.0) -> str:
+    """Stop a node process with SIGINT (SIGKILL after ``grace_s``); returns what it printed, if piped."""
     if process.poll() is None:
         process.send_signal(signal.SIGINT)
     try:
-        output = process.communicate(timeout=15)[0]
+        output = process.communicate(timeout=grace_s)[0]
     except subprocess.TimeoutExpired:
         process.kill()
         output = process.communicate()[0]

@@ -114,7 +114,8 @@ def test_colcon_builds_the_workspace_and_a_node_runs_from_the_install_space(tmp_
         maps = Path(f"/proc/{process.pid}/maps").read_text() if process.poll() is None else ""
     finally:
         node.destroy_node()
-        stop_process(process)
+        # 0.5 s alone; a clean-clone CI beside an evaluation on 2 cores once took over 15 s
+        stop_process(process, grace_s=60.0)
     output = node_log.read_text(errors="replace")
     assert ready, f"/medor/predict_rollouts not available within 60 s:\n{tail(output)}"
     assert process.returncode == 0, f"dynamics_node exited with {process.returncode} on SIGINT:\n{tail(output)}"
