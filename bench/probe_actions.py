@@ -30,11 +30,12 @@ import numpy as np
 from tqdm import tqdm
 
 from medor_core.metrics import normalized_improvement_flattening, projected_area
-from medor_core.types import EpisodeRequest, PickPlaceAction, RolloutRequest
+from medor_core.camera import PinholeCamera
+from medor_core.types import EpisodeRequest, RolloutRequest
 from medor_planner.sampler import PICK_STRATEGIES, SamplerConfig, sample_actions
 from medor_sim_bridge.episodes import TestStateSpec, generate_test_state, load_test_states, save_test_states
 from medor_sim_bridge.sim_session import SimConfig, SimSession
-from medor_sim_bridge.simulated_rollouts import SimulatedRollouts
+from medor_sim_bridge.simulated_rollouts import SimulatedRollouts, executor_mirror
 from medor_sim_bridge.world import MujocoParams, WorldConfig, make_world
 
 
@@ -59,11 +60,10 @@ def probe_state(session: SimSession, rollouts: SimulatedRollouts, index: int, co
     full = observation.full
     request = RolloutRequest(mesh=full, picks=candidates.picks, places=candidates.places,
                              pick_vertices=np.zeros(len(candidates.picks), np.int64))
-    refused = np.array([session.goal_problem(PickPlaceAction(pick=p, place=q, frame_id=full.frame_id)) is not None
-                        for p, q in zip(candidates.picks, candidates.places)], bool)
-    minimum = session.config.min_visible_fraction
+    with session.lock:
+        refused, keep = executor_mirror(session, request)
     result = rollouts(session.garment, full.positions, np.arange(full.num_vertices), request, refused=refused,
-                      keep=lambda after: session.fraction_in_view(after) >= minimum)
+                      keep=keep)
     coverage_0 = projected_area(full.positions, full.faces)
     return np.array([normalized_improvement_flattening(projected_area(final, full.faces), coverage_0, coverage_max)
                      for final in result.final_positions])
@@ -87,7 +87,10 @@ def main() -> None:
     state_file = args.states
     if args.regenerate:
         state_file = tempfile.mkstemp(suffix=".npz")[1]
-        world, camera = make_world(world_config), SimSession(SimConfig()).camera
+        defaults = SimConfig()  # the camera sim_node renders with
+        camera = PinholeCamera.top_down(defaults.image_width, defaults.image_height, defaults.fov_deg,
+                                        defaults.camera_height)
+        world = make_world(world_config)
         for index in tqdm(args.indices, desc="regenerating states", unit="state"):
             garment_seed = states[index].garment_seed
             spec = TestStateSpec(states[index].category, "flattening", len(states), seed=garment_seed // 100_000,

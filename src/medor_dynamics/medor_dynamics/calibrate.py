@@ -64,7 +64,8 @@ def load_calibration(path: str | Path) -> dict[str, XpbdParams]:
         raise ValueError(f"xpbd_params_file {path}: cannot read it: {error}") from None
     if not isinstance(document, dict) or not isinstance(document.get("categories"), dict):
         raise ValueError(f"xpbd_params_file {path}: field 'categories' (a mapping) is missing")
-    known = {f.name: f.type for f in dataclasses.fields(XpbdParams)}
+    defaults = XpbdParams()
+    known = [f.name for f in dataclasses.fields(XpbdParams)]
     table = {}
     for category, section in document["categories"].items():
         params = (section or {}).get("params")
@@ -77,11 +78,9 @@ def load_calibration(path: str | Path) -> dict[str, XpbdParams]:
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not np.isfinite(value) or value < 0:
                 raise ValueError(f"xpbd_params_file {path}: field 'categories.{category}.params.{name}' must be a "
                                  f"non-negative number, got {value!r}")
-        try:
-            table[category] = dataclasses.replace(XpbdParams(), **{k: (int(v) if k in ("iterations", "substeps")
-                                                                       else float(v)) for k, v in params.items()})
-        except (TypeError, ValueError) as error:
-            raise ValueError(f"xpbd_params_file {path}: field 'categories.{category}.params': {error}") from None
+        # each value as the type of its default (iterations and substeps are counts)
+        table[category] = dataclasses.replace(defaults, **{name: type(getattr(defaults, name))(value)
+                                                           for name, value in params.items()})
     return table
 
 

@@ -85,12 +85,9 @@ def _corner_pick_points(mesh: ClothMesh, camera: PinholeCamera, k: int, rng: np.
     pool = corners if len(corners) else cloth
     at_corner = rng.random(k) < config.corner_probability
     rows_cols = np.where(at_corner[:, None], pool[rng.integers(len(pool), size=k)], cloth[rng.integers(len(cloth), size=k)])
-    depth = frame.depth[rows_cols[:, 0], rows_cols[:, 1]].astype(np.float64)
-    uv = rows_cols[:, ::-1].astype(np.float64)  # (column, row) = (u, v)
-    camera_points = np.column_stack([(uv[:, 0] - camera.intrinsics.cx) / camera.intrinsics.fx,
-                                     (uv[:, 1] - camera.intrinsics.cy) / camera.intrinsics.fy, np.ones(k)]) * depth[:, None]
-    pose = camera.world_from_camera
-    return camera_points @ pose[:3, :3].T + pose[:3, 3]
+    rows, columns = rows_cols[:, 0], rows_cols[:, 1]
+    depth = frame.depth[rows, columns].astype(np.float64)
+    return camera.camera_to_world(camera.pixel_rays()[rows, columns] * depth[:, None])
 
 
 def _world_rays(camera: PinholeCamera, uv: np.ndarray) -> np.ndarray:

@@ -36,6 +36,7 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -152,6 +153,20 @@ class SimulatedRollouts:
         return RolloutResult(final_positions=final, compute_time_s=time.perf_counter() - start)
 
 
+def executor_mirror(session, request: RolloutRequest) -> tuple[np.ndarray, Callable[[np.ndarray], bool]]:
+    """What ``SimSession.execute`` would do with each candidate of ``request``: (K,) bool ``refused``
+    (an invalid goal) and ``keep(final sim positions (V, 3))``, false for an outcome it would undo
+    (less than ``min_visible_fraction`` of the cloth in view). Call with ``session.lock`` held."""
+    refused = np.array([session.goal_problem(PickPlaceAction(pick=pick, place=place, frame_id=request.mesh.frame_id))
+                        is not None for pick, place in zip(request.picks, request.places)], bool)
+    minimum = session.config.min_visible_fraction
+
+    def keep(after: np.ndarray) -> bool:
+        return session.fraction_in_view(after) >= minimum
+
+    return refused, keep
+
+
 def simulated_rollouts_from_session(session, request: RolloutRequest, rollouts: SimulatedRollouts | None = None,
                                     mirror_execute: bool = True) -> RolloutResult:
     """Oracle rollouts from a ``SimSession``'s current state (garment, sim positions, registration,
@@ -167,17 +182,7 @@ def simulated_rollouts_from_session(session, request: RolloutRequest, rollouts: 
         garment = session.garment
         positions = session.world.positions()
         registration = session.planning.registration.copy()
-        refused = keep = None
-        if mirror_execute:
-            refused = np.array([session.goal_problem(PickPlaceAction(pick=pick, place=place,
-                                                                     frame_id=request.mesh.frame_id)) is not None
-                                for pick, place in zip(request.picks, request.places)], bool)
-    if mirror_execute:
-        minimum = session.config.min_visible_fraction
-
-        def keep(after):
-            return session.fraction_in_view(after) >= minimum
-
+        refused, keep = executor_mirror(session, request) if mirror_execute else (None, None)
     owned = rollouts is None
     if owned:
         rollouts = SimulatedRollouts(WorldConfig(backend=session.config.backend), session.config.primitive)
@@ -189,4 +194,4 @@ def simulated_rollouts_from_session(session, request: RolloutRequest, rollouts: 
 
 
 __all__ = ["DIVERGED", "INVALID", "MISSED", "NOOP", "SIMULATED", "UNDONE", "RolloutStats", "SimulatedRollouts",
-           "simulated_rollouts_from_session"]
+           "executor_mirror", "simulated_rollouts_from_session"]
