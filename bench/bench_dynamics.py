@@ -5,7 +5,8 @@ rollouts (10 pull + 6 settle model steps) per model and dtype, and of one planni
 (sampling + rollouts + scoring). The GNN is the full (paper) config (``--gnn-config cpu``: the shipped
 size) with untrained weights: speed
 does not depend on them. With ``--data`` (a medor-collect directory) it also prints the prediction
-error against the simulator on the recorded pick-and-places: GNN (``--checkpoint``), XPBD and
+error against the simulator on the held-out recorded pick-and-places (the training's split, per
+category): GNN (``--checkpoint``), XPBD (defaults, and calibrated with ``--xpbd-params-file``) and
 "no motion".
 
 ``--compile`` runs the GNN through torch.compile (compiled before timing; the compile time is
@@ -56,7 +57,7 @@ def main() -> None:
     parser.add_argument("--gnn-config", default="full", choices=sorted(CONFIGS), help="GNN size for the speed table")
     parser.add_argument("--compile", action="store_true", help="GNN through torch.compile")
     parser.add_argument("--chunk-size", type=int, default=RolloutConfig.chunk_size, help="candidates per batch")
-    parser.add_argument("--data", help="medor-collect directory for the prediction-error comparison")
+    parser.add_argument("--data", nargs="+", help="medor-collect directories for the prediction-error comparison")
     parser.add_argument("--checkpoint", help="GNN model.pt for the prediction-error comparison")
     parser.add_argument("--xpbd-params-file", default="",
                         help="medor-calibrate-xpbd output: time XPBD with its Trousers parameters (their held-out "
@@ -94,18 +95,21 @@ def main() -> None:
                     decision = time.perf_counter() - begin
                     print(f"| {name} | {device} | {dtype} | {k} + no-op | {rollouts:.2f} | {decision:.2f} |", flush=True)
     if args.data:
-        from medor_dynamics.train import TrainConfig, load_records, split_records, validation_error
+        from medor_dynamics.train import TrainConfig, load_records, split_records, validation_by_category
 
         records, _ = split_records(load_records(args.data), TrainConfig.validation_fraction)  # held out in training
-        models = {"xpbd": XpbdModel()}
+        models = {"xpbd (defaults)": XpbdModel()}
+        if calibrated is not None:
+            models["xpbd (calibrated)"] = calibrated
         if args.checkpoint:
             models["gnn"] = load_checkpoint(args.checkpoint)
         actions = sum(len(r.actions) for r in records)
         print(f"\nheld-out pick-and-places: {actions} of {len(records)} trajectories")
-        print("| model | final mean vertex error (mm) | no motion (mm) |\n|---|---|---|")
+        print("| model | category | final mean vertex error (mm) | no motion (mm) | actions |\n|---|---|---|---|---|")
         for name, model in models.items():
-            error, still = validation_error(model, records)
-            print(f"| {name} | {1000 * error:.1f} | {1000 * still:.1f} |")
+            for category, row in validation_by_category(model, records).items():
+                print(f"| {name} | {category} | {1000 * row['error_m']:.1f} | {1000 * row['no_motion_m']:.1f} | "
+                      f"{row['actions']} |", flush=True)
 
 
 if __name__ == "__main__":

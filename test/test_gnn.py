@@ -93,6 +93,28 @@ def test_edges_never_join_two_candidates(mesh):
     assert torch.equal(inputs.senders // n, inputs.receivers // n)
 
 
+def test_the_integrator_and_its_inverse_agree(mesh):
+    model = GnnDynamics(CONFIGS["tiny"])
+    _, _, history = batch_inputs(model, mesh)
+    later = history[:, -1] + torch.randn_like(history[:, -1]) * 0.01
+    torch.testing.assert_close(model.integrate(history, model.acceleration_of(history, later)), later)
+    still = history[:, -1:].repeat(1, history.shape[1], 1, 1)
+    torch.testing.assert_close(model.integrate(still, torch.zeros_like(still[:, 0])), still[:, -1])
+
+
+def test_the_picked_flag_marks_only_the_candidates_that_still_hold_the_cloth(mesh):
+    model = GnnDynamics(CONFIGS["tiny"])
+    _, constants, history = batch_inputs(model, mesh, k=3)
+    n = mesh.num_vertices
+    picked = torch.tensor([4, 9, 2])
+    inputs = model.features(history, picked, constants, holding=torch.tensor([True, False, True]))
+    flags = inputs.nodes[:, -2].reshape(3, n)
+    assert flags.sum() == 2 and flags[0, 4] == 1 and flags[1].sum() == 0 and flags[2, 2] == 1
+    torch.testing.assert_close(inputs.nodes[:, -1], 1.0 - inputs.nodes[:, -2])
+    everyone = model.features(history, picked, constants)
+    assert everyone.nodes[:, -2].sum() == 3
+
+
 def test_the_picked_node_follows_the_picker(mesh):
     model = GnnDynamics(CONFIGS["tiny"])
     _, constants, history = batch_inputs(model, mesh, k=2)

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from medor_dynamics.gnn import load_checkpoint
-from medor_dynamics.train import TrainConfig, load_records, train
+from medor_dynamics.train import MeshRecord, TrainConfig, load_records, random_walk_noise, split_records, train
 from medor_sim_bridge.collect import CollectConfig, collect
 
 torch.set_num_threads(1)
@@ -22,6 +22,14 @@ def dataset(tmp_path_factory):
     return out
 
 
+@pytest.fixture(scope="module")
+def shirt_dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("dynamics-data-shirt")
+    collect(out, CollectConfig(categories=("Shirt",), trajectories=2, length=1, shard_size=2, resolution=0.03,
+                               image_size=24, move_steps=20, settle_steps=10, num_random_actions=1), progress=False)
+    return out
+
+
 def test_samples_come_from_the_planning_mesh_motion(dataset):
     records = load_records(dataset)
     assert len(records) == 3 and all(len(r.actions) == 2 for r in records)
@@ -29,13 +37,36 @@ def test_samples_come_from_the_planning_mesh_motion(dataset):
     assert action.positions.shape == (1 + 30 // 5, len(records[0].rest), 3)
 
 
-def test_a_tiny_training_run_lowers_the_loss_and_resumes(dataset, tmp_path):
+def test_the_random_walk_noise_has_the_asked_std_on_the_last_velocity():
+    noise = random_walk_noise((64, 6, 200, 3), 1e-3, torch.Generator().manual_seed(0))
+    assert noise.shape == (64, 6, 200, 3) and torch.all(noise[:, 0] == 0)
+    velocities = noise[:, 1:] - noise[:, :-1]
+    assert abs(velocities[:, -1].std().item() - 1e-3) < 5e-5
+    assert abs(velocities[:, 0].std().item() - 1e-3 / 5**0.5) < 3e-5  # each step noise_std / sqrt(H)
+
+
+def test_each_category_of_each_directory_holds_out_its_first_trajectories():
+    def records(category, count):
+        return [MeshRecord(faces=None, rest=None, actions=[], category=f"{category}") for _ in range(count)]
+
+    first, second, third = records("Shirt", 20), records("Skirt", 5), records("Shirt", 10)
+    validation, training = split_records(first + second + third, 0.1)
+    assert validation == first[:2] + second[:1] + third[:1]
+    assert training == first[2:] + second[1:] + third[1:]
+
+
+def test_a_tiny_training_run_lowers_the_loss_and_resumes(dataset, shirt_dataset, tmp_path):
     config = TrainConfig(model="tiny", epochs=4, learning_rate=1e-3, batch_size=8)
-    first = train(dataset, tmp_path, config, progress=False)
+    first = train([dataset, shirt_dataset], tmp_path, config, progress=False)
     assert len(first) == 4 and first[-1]["train_loss"] < first[0]["train_loss"]
     assert (tmp_path / "loss.png").stat().st_size > 5000
-    assert json.loads((tmp_path / "metrics.json").read_text())["epochs"][-1]["epoch"] == 4
-    more = train(dataset, tmp_path, TrainConfig(**{**config.__dict__, "epochs": 5}), progress=False)
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["epochs"][-1]["epoch"] == 4 and len(metrics["data"]) == 2
+    assert set(metrics["epochs"][-1]["val_error_by_category_m"]) == {"Trousers", "Shirt"}
+    xpbd = metrics["baselines"]["xpbd"]  # the shipped calibrated XPBD on the same held-out actions
+    assert set(xpbd) == {"Trousers", "Shirt"} and all(v["error_m"] > 0 and v["actions"] >= 1 for v in xpbd.values())
+    assert xpbd["Trousers"]["actions"] == 2 and xpbd["Shirt"]["actions"] == 1  # one trajectory each held out
+    more = train([dataset, shirt_dataset], tmp_path, TrainConfig(**{**config.__dict__, "epochs": 5}), progress=False)
     assert [m["epoch"] for m in more] == [1, 2, 3, 4, 5] and more[:4] == first
     model = load_checkpoint(tmp_path / "model.pt")
     assert model.config.hidden == 16 and not torch.all(model.output_normalizer.std == 1)

@@ -2,7 +2,8 @@
 
 For each chosen category and task it makes (once, saved under ``<out>/test_states``) a fixed set of
 test states from garment seeds never trained on (``--test-seed`` 20: garment seeds from 2 000 000;
-training uses the seeds below 1 000 000, perception's held-out frames 1 000 000 and up); flattening
+training uses the seeds below 1 000 000 and, for the dynamics, 3 000 000 and up (``medor-collect
+--seed 3``); perception's held-out frames 1 000 000 and up); flattening
 states keep C_0 / C_max < 0.7 (paper). Then it drives the node graph, one process per node, for
 every method on the very same states:
 

@@ -6,7 +6,9 @@ collision edges), edge type one-hot (mesh, collision). Encoders and decoder are 
 ``mlp_layers`` hidden layers of ``hidden`` units (paper: 3 x 128); the processor is
 ``message_passing_steps`` (paper: 10) interaction blocks with residual node and edge updates and
 sum aggregation. The decoder predicts each node's acceleration; integration is semi-implicit Euler
-over ``dt`` = 0.05 s, and the picked node follows the picker kinematically (Algorithm 1).
+over ``dt`` = 0.05 s (``integrate``; training's targets come from its inverse, ``acceleration_of``),
+and the picked node follows the picker kinematically (Algorithm 1). The feature layout is the
+model's own (``features``): training builds its inputs with it, never by patching columns.
 Input and output normalisation statistics are buffers of the model, so they travel in its
 checkpoint.
 
@@ -215,15 +217,31 @@ class GnnDynamics(nn.Module):
             self.node_normalizer(inputs.nodes).to(dtype), self.edge_normalizer(inputs.edges).to(dtype),
             inputs.senders, inputs.receivers)
         acceleration = self.output_normalizer.inverse(normalized.float()).reshape(k, n, 3).to(history.dtype)
-        velocity = (history[:, -1] - history[:, -2]) / self.dt + acceleration * self.dt
-        positions = history[:, -1] + velocity * self.dt
+        positions = self.integrate(history, acceleration)
         if picker is not None:
             positions[torch.arange(k, device=positions.device), picked] = picker.to(positions.dtype)
         return positions
 
+    # -- the integrator and its inverse (the only place either is written) -----------------------
+    def integrate(self, history: torch.Tensor, acceleration: torch.Tensor) -> torch.Tensor:
+        """Semi-implicit Euler: (K, H + 1, N, 3) positions and (K, N, 3) accelerations -> the (K, N, 3)
+        positions one step of ``dt`` later."""
+        velocity = (history[:, -1] - history[:, -2]) / self.dt + acceleration * self.dt
+        return history[:, -1] + velocity * self.dt
+
+    def acceleration_of(self, history: torch.Tensor, next_positions: torch.Tensor) -> torch.Tensor:
+        """The inverse of ``integrate``: the (K, N, 3) acceleration that takes ``history`` to
+        ``next_positions`` (the training target)."""
+        return (next_positions - 2 * history[:, -1] + history[:, -2]) / self.dt**2
+
     # -- features and network --------------------------------------------------------------------
-    def features(self, history: torch.Tensor, picked: torch.Tensor | None, constants: dict) -> GraphInputs:
-        """Raw (unnormalised) node and edge features of a (K, H + 1, N, 3) position history."""
+    def features(self, history: torch.Tensor, picked: torch.Tensor | None, constants: dict,
+                 holding: torch.Tensor | None = None) -> GraphInputs:
+        """Raw (unnormalised) node and edge features of a (K, H + 1, N, 3) position history.
+
+        picked: (K,) vertex each candidate's picker holds, or None when no candidate holds the cloth;
+        holding: (K,) bool, which candidates still hold it (default: all), so that one batch can mix
+        samples from the pull and from the settling after the release."""
         k, steps, n, _ = history.shape
         history = history.float()
         velocities = (history[:, 1:] - history[:, :-1]) / self.dt  # (K, H, N, 3)
@@ -234,7 +252,10 @@ class GnnDynamics(nn.Module):
         current = history[:, -1]
         is_picked = torch.zeros(k, n, device=history.device)
         if picked is not None:
-            is_picked[torch.arange(k, device=history.device), picked] = 1.0
+            rows = torch.arange(k, device=history.device)
+            if holding is not None:
+                rows, picked = rows[holding], picked[holding]
+            is_picked[rows, picked] = 1.0
         nodes = torch.cat([velocities.permute(0, 2, 1, 3).reshape(k, n, -1), current[..., 2:3],
                            is_picked[..., None], 1.0 - is_picked[..., None]], dim=-1).reshape(k * n, -1)
         flat = current.reshape(k * n, 3)

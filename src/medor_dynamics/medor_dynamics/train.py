@@ -3,16 +3,24 @@
 A sample is one model step of one recorded action: the planning-mesh positions every 0.05 s
 (``Trajectory.action_planning_positions``), the ``history`` positions before step t (padded with
 the first, resting frame), the picked planning vertex and the picker position (NaN once
-released). The loss is the MSE of the normalised one-step acceleration over the free nodes, with
-Gaussian noise of ``noise_std`` metres on the input positions (GNS) and the target taken from the
-noisy current position. A batch holds ``batch_size`` samples of one trajectory (one mesh, so one
-disjoint graph). Adam (paper: lr 1e-4, batch 16), ReduceLROnPlateau on the validation error
-(VCD: factor 0.8, patience 3).
+released). The loss is the MSE of the normalised one-step acceleration over the free nodes. Input
+noise follows GNS (Sanchez-Gonzalez et al. 2020, ``random_walk_noise``): a random walk on the
+history's velocities whose last step has a std of ``noise_std`` metres per model step, added to the
+free nodes' positions, with the target position moved by the last position noise, so the model
+learns to undo the velocity error and not the position's. The acceleration target is the model's
+own ``acceleration_of`` (the inverse of the integrator it rolls out with) and the inputs its own
+``features``. A batch holds ``batch_size`` samples of one trajectory (one mesh, so one disjoint
+graph). Adam (paper: lr 1e-4, batch 16), ReduceLROnPlateau on the validation error (VCD: factor
+0.8, patience 3).
 
-Validation (every epoch): roll each held-out action forward with the rollout engine from its first
-frame and report the mean vertex error of the final frame against the simulator, beside the "no
-motion" baseline. The normalisation statistics are fitted on the training set before the first
-epoch and saved in the checkpoint. ``checkpoint.pt`` (weights, optimiser, epoch, losses) is
+Data: one or several ``medor-collect`` directories, any categories (the paper trains one model for
+all). Held out: the first ``validation_fraction`` of each category's trajectories in each directory
+(``split_records``, the split ``medor-calibrate-xpbd`` uses), so the GNN and the calibrated XPBD are
+scored on the same recordings. Validation (every epoch): roll each held-out action forward with the
+rollout engine from its first frame and report the mean vertex error of the final frame against the
+simulator, per category and over all held-out actions, beside "no motion" and (once, before the first
+epoch) the shipped calibrated XPBD. The normalisation statistics are fitted on the training set
+before the first epoch and saved in the checkpoint. ``checkpoint.pt`` (weights, optimiser, epoch, losses) is
 written atomically after every epoch; a restart resumes from it. With ``torchrun --nproc_per_node
 N`` each process trains on every N-th batch, data parallel as DDP does it (torch.distributed, gloo:
 parameters broadcast from rank 0, gradients all-reduced and averaged every step); rank 0 writes.
@@ -47,10 +55,11 @@ class TrainConfig:
     epochs: int = 120
     batch_size: int = 16
     learning_rate: float = 1e-4
-    noise_std: float = 3e-4  # m on the input positions
+    noise_std: float = 1e-3  # m per model step: std of the random walk's last velocity noise (GNS)
     validation_fraction: float = 0.1
     seed: int = 0
     max_normalizer_batches: int = 200
+    batches_per_epoch: int = 0  # 0: as many batches as a pass over every training sample takes
 
 
 @dataclass(frozen=True, eq=False)
@@ -69,6 +78,7 @@ class MeshRecord:
     faces: np.ndarray
     rest: np.ndarray
     actions: list[ActionRecord]
+    category: str = ""
 
 
 def records_of(trajectories) -> list[MeshRecord]:
@@ -77,22 +87,44 @@ def records_of(trajectories) -> list[MeshRecord]:
     for t in trajectories:
         actions = [ActionRecord(t.action_planning_positions[a].astype(np.float32), t.action_picker[a],
                                 int(t.picked_planning_vertex[a])) for a in range(len(t.picks))]
-        records.append(MeshRecord(t.planning_faces, t.planning_rest.astype(np.float64), actions))
+        records.append(MeshRecord(t.planning_faces, t.planning_rest.astype(np.float64), actions, t.category))
     return records
 
 
-def load_records(directory: str | Path) -> list[MeshRecord]:
-    records = records_of(read_dataset(directory))
-    if not records:
-        raise ValueError(f"{directory}: no trajectories")
+def load_records(directories) -> list[MeshRecord]:
+    """Records of one ``medor-collect`` directory or of a list of them, in that order."""
+    directories = [directories] if isinstance(directories, (str, Path)) else list(directories)
+    records = []
+    for directory in directories:
+        found = records_of(read_dataset(directory))
+        if not found:
+            raise ValueError(f"{directory}: no trajectories")
+        records += found
     return records
+
+
+def split_group(records: list[MeshRecord], validation_fraction: float) -> tuple[list[MeshRecord], list[MeshRecord]]:
+    """(validation, training) of one group: the first ``validation_fraction`` of the trajectories
+    are held out (at least one; with a single trajectory it serves as both)."""
+    split = max(1, int(round(len(records) * validation_fraction))) if len(records) > 1 else 0
+    return records[:split] or records, records[split:] or records
 
 
 def split_records(records: list[MeshRecord], validation_fraction: float) -> tuple[list[MeshRecord], list[MeshRecord]]:
-    """(validation, training): the first ``validation_fraction`` of the trajectories are held out
-    (at least one; with a single trajectory it serves as both)."""
-    split = max(1, int(round(len(records) * validation_fraction))) if len(records) > 1 else 0
-    return records[:split] or records, records[split:] or records
+    """(validation, training): ``split_group`` of each category, in the order the records came (so a
+    list of several directories is split directory by directory, as ``load_records`` concatenates
+    them: a directory's category group is a contiguous run of records)."""
+    validation, training = [], []
+    start = 0
+    while start < len(records):
+        stop = start
+        while stop < len(records) and records[stop].category == records[start].category:
+            stop += 1
+        held, kept = split_group(records[start:stop], validation_fraction)
+        validation += held
+        training += kept
+        start = stop
+    return validation, training
 
 
 def sample_batch(record: MeshRecord, history: int, size: int, rng: np.random.Generator):
@@ -111,45 +143,51 @@ def sample_batch(record: MeshRecord, history: int, size: int, rng: np.random.Gen
             torch.tensor(picked), torch.from_numpy(np.stack(picker)))
 
 
+def random_walk_noise(shape: tuple, noise_std: float, generator: torch.Generator) -> torch.Tensor:
+    """GNS input noise for a (B, H + 1, N, 3) position history: the H velocities (metres per model
+    step) get a random walk whose last step has std ``noise_std`` (each step ``noise_std / sqrt(H)``),
+    and the positions the running sum of it (the oldest position unchanged)."""
+    b, steps, n, _ = shape
+    velocities = torch.randn((b, steps - 1, n, 3), generator=generator) * (noise_std / max(1, steps - 1) ** 0.5)
+    velocity_noise = torch.cumsum(velocities, dim=1)
+    return torch.cat([torch.zeros(b, 1, n, 3), torch.cumsum(velocity_noise, dim=1)], dim=1)
+
+
+def free_nodes(k: int, n: int, picked: torch.Tensor, holding: torch.Tensor) -> torch.Tensor:
+    """(K, N) bool: the nodes the model predicts (all but the vertex a picker still holds)."""
+    free = torch.ones(k, n, dtype=torch.bool)
+    free[torch.arange(k)[holding], picked[holding]] = False
+    return free
+
+
 def batch_loss(model: GnnDynamics, record: MeshRecord, graph, batch, noise_std: float, generator) -> torch.Tensor:
     history, target, picked, picker = batch
-    k = history.shape[0]
-    noisy = history + torch.randn(history.shape, generator=generator) * noise_std
-    constants = model.prepare(graph, record.faces, record.rest, k, torch.device("cpu"), torch.float32)
+    k, _, n, _ = history.shape
     holding = torch.isfinite(picker[:, 0])
-    inputs = model.features(noisy, picked, constants) if holding.all() else _features_mixed(model, noisy, picked,
-                                                                                          holding, constants)
-    dt = model.dt
-    acceleration = (target - 2 * noisy[:, -1] + noisy[:, -2]) / dt**2
-    predicted = model(inputs).reshape(k, -1, 3)
-    expected = model.output_normalizer(acceleration)
-    free = torch.ones(predicted.shape[:2], dtype=torch.bool)
-    free[torch.arange(k)[holding], picked[holding]] = False
+    free = free_nodes(k, n, picked, holding)
+    noise = random_walk_noise(history.shape, noise_std, generator) * free[:, None, :, None]
+    noisy = history + noise
+    constants = model.prepare(graph, record.faces, record.rest, k, torch.device("cpu"), torch.float32)
+    inputs = model.features(noisy, picked, constants, holding)
+    # GNS: the target moves with the last position noise, so only the velocity noise is corrected
+    expected = model.output_normalizer(model.acceleration_of(noisy, target + noise[:, -1]))
+    predicted = model(inputs).reshape(k, n, 3)
     return ((predicted - expected) ** 2)[free].mean()
-
-
-def _features_mixed(model, history, picked, holding, constants):
-    """Features when some samples hold the cloth and others have released it."""
-    inputs = model.features(history, picked, constants)
-    n = history.shape[2]
-    released = torch.nonzero(~holding).flatten()
-    rows = released * n + picked[released]
-    inputs.nodes[rows, -2] = 0.0  # not picked
-    inputs.nodes[rows, -1] = 1.0
-    return inputs
 
 
 def fit_normalizers(model: GnnDynamics, records, graphs, config: TrainConfig, rng) -> None:
     nodes, edges, outputs = [], [], []
     for _ in range(min(config.max_normalizer_batches, 20 * len(records))):
         r = int(rng.integers(len(records)))
-        history, target, picked, _ = sample_batch(records[r], model.history_length, config.batch_size, rng)
+        history, target, picked, picker = sample_batch(records[r], model.history_length, config.batch_size, rng)
         constants = model.prepare(graphs[r], records[r].faces, records[r].rest, len(history), torch.device("cpu"),
                                   torch.float32)
-        inputs = model.features(history, picked, constants)
+        holding = torch.isfinite(picker[:, 0])
+        inputs = model.features(history, picked, constants, holding)
         nodes.append(inputs.nodes)
         edges.append(inputs.edges)
-        outputs.append(((target - 2 * history[:, -1] + history[:, -2]) / model.dt**2).reshape(-1, 3))
+        free = free_nodes(len(history), history.shape[2], picked, holding)
+        outputs.append(model.acceleration_of(history, target)[free])
     model.node_normalizer.fit(torch.cat(nodes))
     model.edge_normalizer.fit(torch.cat(edges))
     model.output_normalizer.fit(torch.cat(outputs))
@@ -158,6 +196,27 @@ def fit_normalizers(model: GnnDynamics, records, graphs, config: TrainConfig, rn
 def validation_error(model: GnnDynamics, records: list[MeshRecord]) -> tuple[float, float]:
     """Mean vertex error (m) of the final frame of each held-out action: model, and "no motion".
     ``model`` is any rollout-engine model (GNN or XPBD)."""
+    errors, still = action_errors(model, records)
+    return float(np.mean(errors)), float(np.mean(still))
+
+
+def validation_by_category(model, records: list[MeshRecord]) -> dict[str, dict]:
+    """``validation_error`` per category: {category: {"error_m", "no_motion_m", "actions"}}.
+    ``model`` is a rollout-engine model or a ``predictor.CategoryModels`` (each category its own)."""
+    by_category: dict[str, list[MeshRecord]] = {}
+    for record in records:
+        by_category.setdefault(record.category, []).append(record)
+    table = {}
+    for category, group in by_category.items():
+        chosen = model.for_category(category) if hasattr(model, "for_category") else model
+        errors, still = action_errors(chosen, group)
+        table[category] = {"error_m": float(np.mean(errors)), "no_motion_m": float(np.mean(still)),
+                           "actions": len(errors)}
+    return table
+
+
+def action_errors(model, records: list[MeshRecord]) -> tuple[list[float], list[float]]:
+    """Final mean vertex error (m) of each action of ``records``: the model's, and "no motion"."""
     errors, still = [], []
     training = getattr(model, "training", False)
     if training:
@@ -170,14 +229,14 @@ def validation_error(model: GnnDynamics, records: list[MeshRecord]) -> tuple[flo
             predicted = rollout(model, mesh, start[[action.picked]], action.picker[pull][None],
                                 np.array([action.picked]),
                                 RolloutConfig(pull_steps=pull, settle_steps=len(action.positions) - 1 - pull))[0]
-            errors.append(np.linalg.norm(predicted - final, axis=1).mean())
-            still.append(np.linalg.norm(start - final, axis=1).mean())
+            errors.append(float(np.linalg.norm(predicted - final, axis=1).mean()))
+            still.append(float(np.linalg.norm(start - final, axis=1).mean()))
     if training:
         model.train()
-    return float(np.mean(errors)), float(np.mean(still))
+    return errors, still
 
 
-def plot_losses(path: Path, history: list[dict]) -> None:
+def plot_losses(path: Path, history: list[dict], xpbd_error_m: float | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -189,6 +248,8 @@ def plot_losses(path: Path, history: list[dict]) -> None:
     left.set(xlabel="epoch", ylabel="one-step loss (normalised)", title="training")
     right.plot(epochs, [1000 * h["val_error_m"] for h in history], "o-", label="GNN")
     right.plot(epochs, [1000 * h["no_motion_error_m"] for h in history], "--", label="no motion")
+    if xpbd_error_m is not None:
+        right.axhline(1000 * xpbd_error_m, color="tab:green", linestyle=":", label="calibrated XPBD")
     right.set(xlabel="epoch", ylabel="final vertex error (mm)", title="validation rollouts")
     right.legend()
     fig.tight_layout()
@@ -196,8 +257,23 @@ def plot_losses(path: Path, history: list[dict]) -> None:
     plt.close(fig)
 
 
-def train(data: str | Path, out: str | Path, config: TrainConfig, progress: bool = True) -> list[dict]:
-    """Train (or resume) into ``out``; returns the per-epoch metrics."""
+def xpbd_baseline(validation: list[MeshRecord]) -> dict[str, dict]:
+    """The shipped calibrated XPBD (``predictor.XPBD_CALIBRATION``, each category its fitted or
+    default parameters) on the held-out records, per category."""
+    from medor_dynamics.predictor import XPBD_CALIBRATION, make_model
+
+    return validation_by_category(make_model("xpbd", xpbd_params_file=XPBD_CALIBRATION), validation)
+
+
+def overall(table: dict[str, dict]) -> float:
+    """Mean over every held-out action of a ``validation_by_category`` table."""
+    return float(sum(v["error_m"] * v["actions"] for v in table.values()) / sum(v["actions"] for v in table.values()))
+
+
+def train(data, out: str | Path, config: TrainConfig, progress: bool = True, xpbd: bool = True) -> list[dict]:
+    """Train (or resume) into ``out`` on one ``medor-collect`` directory or a list of them; returns
+    the per-epoch metrics. ``xpbd``: score the shipped calibrated XPBD on the held-out split once (the
+    baseline in metrics.json and loss.png)."""
     distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
     rank, world = 0, 1
     if distributed:
@@ -219,12 +295,21 @@ def train(data: str | Path, out: str | Path, config: TrainConfig, progress: bool
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         metrics = json.loads(state["history"])
+        baselines = json.loads(state.get("baselines", "{}"))
     else:
         fit_normalizers(model, training, graphs, config, np.random.default_rng(config.seed))
+        baselines = {}
+    if xpbd and "xpbd" not in baselines and rank == 0:
+        baselines["xpbd"] = xpbd_baseline(validation)
+        if progress:
+            print("calibrated XPBD on the held-out split: " + ", ".join(
+                f"{c} {1000 * v['error_m']:.1f} mm (no motion {1000 * v['no_motion_m']:.1f}, {v['actions']} actions)"
+                for c, v in baselines["xpbd"].items()), flush=True)
     if distributed:  # data parallel as DDP does it: same start, gradients averaged every step
         for tensor in model.state_dict().values():
             torch.distributed.broadcast(tensor, 0)
-    batches_per_epoch = max(1, sum(len(r.actions) for r in training) * 16 // config.batch_size)
+    batches_per_epoch = config.batches_per_epoch or max(1, sum(len(r.actions) for r in training) * 16
+                                                        // config.batch_size)
     batches_per_epoch = world * -(-batches_per_epoch // world)  # every rank takes as many steps
     for epoch in range(len(metrics), config.epochs):
         rng = np.random.default_rng([config.seed, epoch])
@@ -247,23 +332,33 @@ def train(data: str | Path, out: str | Path, config: TrainConfig, progress: bool
             optimizer.step()
             losses.append(loss.item())
             bar.set_postfix(loss=f"{np.mean(losses):.4f}")
-        val_error, still = validation_error(model, validation)
+        by_category = validation_by_category(model, validation)
+        val_error = overall(by_category)
+        still = float(sum(v["no_motion_m"] * v["actions"] for v in by_category.values())
+                      / sum(v["actions"] for v in by_category.values()))
         scheduler.step(val_error)
         metrics.append({"epoch": epoch + 1, "train_loss": float(np.mean(losses)), "val_error_m": val_error,
-                        "no_motion_error_m": still, "lr": optimizer.param_groups[0]["lr"], "time": time.time()})
+                        "no_motion_error_m": still,
+                        "val_error_by_category_m": {c: v["error_m"] for c, v in by_category.items()},
+                        "lr": optimizer.param_groups[0]["lr"], "time": time.time()})
         if rank == 0:
             save_checkpoint(checkpoint_path, model, {"optimizer": optimizer.state_dict(),
                                                      "scheduler": scheduler.state_dict(),
-                                                     "history": json.dumps(metrics)})
+                                                     "history": json.dumps(metrics),
+                                                     "baselines": json.dumps(baselines)})
             if val_error <= min(m["val_error_m"] for m in metrics):  # model.pt: the best validation epoch
                 save_checkpoint(out / "model.pt", model)
             tmp = out / ".metrics.json.tmp"
-            tmp.write_text(json.dumps({"config": config.__dict__, "epochs": metrics}, indent=1))
+            data_dirs = [str(data)] if isinstance(data, (str, Path)) else [str(d) for d in data]
+            tmp.write_text(json.dumps({"config": config.__dict__, "data": data_dirs, "baselines": baselines,
+                                       "epochs": metrics}, indent=1))
             os.replace(tmp, out / "metrics.json")
-            plot_losses(out / "loss.png", metrics)
+            plot_losses(out / "loss.png", metrics, overall(baselines["xpbd"]) if "xpbd" in baselines else None)
             if progress:
                 print(f"epoch {epoch + 1}: train loss {metrics[-1]['train_loss']:.4f}, validation final-vertex "
-                      f"error {1000 * val_error:.1f} mm (no motion {1000 * still:.1f} mm)")
+                      f"error {1000 * val_error:.1f} mm (no motion {1000 * still:.1f} mm; "
+                      + ", ".join(f"{c} {1000 * v['error_m']:.1f}" for c, v in by_category.items()) + ")",
+                      flush=True)
     if distributed:
         torch.distributed.destroy_process_group()
     return metrics
@@ -271,20 +366,24 @@ def train(data: str | Path, out: str | Path, config: TrainConfig, progress: bool
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="Train the GNN dynamics (medor-train-dynamics).")
-    parser.add_argument("--data", required=True, help="a medor-collect dataset directory")
+    parser.add_argument("--data", required=True, nargs="+", help="one or several medor-collect directories")
     parser.add_argument("--out", required=True, help="run directory (resumed if it has a checkpoint)")
     defaults = TrainConfig()
     parser.add_argument("--model", default=defaults.model, choices=sorted(CONFIGS))
     parser.add_argument("--epochs", type=int, default=defaults.epochs)
     parser.add_argument("--batch-size", type=int, default=defaults.batch_size)
     parser.add_argument("--learning-rate", type=float, default=defaults.learning_rate)
-    parser.add_argument("--noise-std", type=float, default=defaults.noise_std)
+    parser.add_argument("--noise-std", type=float, default=defaults.noise_std,
+                        help="m per model step: std of the random-walk noise on the last input velocity (GNS)")
+    parser.add_argument("--batches-per-epoch", type=int, default=defaults.batches_per_epoch,
+                        help="batches between validations (0: one pass over the training samples)")
     parser.add_argument("--seed", type=int, default=defaults.seed)
     parser.add_argument("--threads", type=int, default=1, help="torch threads per process")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     config = TrainConfig(model=args.model, epochs=args.epochs, batch_size=args.batch_size,
-                         learning_rate=args.learning_rate, noise_std=args.noise_std, seed=args.seed)
+                         learning_rate=args.learning_rate, noise_std=args.noise_std, seed=args.seed,
+                         batches_per_epoch=args.batches_per_epoch)
     train(args.data, args.out, config)
     return 0
 
