@@ -14,7 +14,7 @@ printed) and ``--chunk-size`` sets the candidates per batch (16 is fastest for t
 a 2-core CPU, whose caches larger batches spill).
 
 Usage: ``.venv/bin/python bench/bench_dynamics.py [--ks 50 500] [--dtypes float32 bfloat16] [--compile]
-[--chunk-size 16] [--data DIR]``
+[--chunk-size 16] [--data DIR ...] [--all-trajectories] [--skip-speed]``
 """
 
 from __future__ import annotations
@@ -59,6 +59,10 @@ def main() -> None:
     parser.add_argument("--chunk-size", type=int, default=RolloutConfig.chunk_size, help="candidates per batch")
     parser.add_argument("--data", nargs="+", help="medor-collect directories for the prediction-error comparison")
     parser.add_argument("--checkpoint", help="GNN model.pt for the prediction-error comparison")
+    parser.add_argument("--all-trajectories", action="store_true",
+                        help="score every trajectory of --data (a test set never trained or tuned on, e.g. the "
+                             "perception evaluation data of seed 1), not the training's held-out split")
+    parser.add_argument("--skip-speed", action="store_true", help="only the prediction-error comparison")
     parser.add_argument("--xpbd-params-file", default="",
                         help="medor-calibrate-xpbd output: time XPBD with its Trousers parameters (their held-out "
                              "errors are in the file)")
@@ -72,7 +76,7 @@ def main() -> None:
           f"XPBD {'calibrated (Trousers)' if calibrated is not None else 'defaults'}; "
           f"GNN config {args.gnn_config}{', compiled' if args.compile else ''}; chunk size {args.chunk_size}")
     print("| model | device | dtype | K | rollouts s | decision s |\n|---|---|---|---|---|---|")
-    for device in args.devices:
+    for device in [] if args.skip_speed else args.devices:
         for name in args.models:
             model = xpbd if name == "xpbd" else GnnDynamics(CONFIGS[args.gnn_config]).eval().to(device)
             if name == "gnn" and args.compile:
@@ -97,14 +101,17 @@ def main() -> None:
     if args.data:
         from medor_dynamics.train import TrainConfig, load_records, split_records, validation_by_category
 
-        records, _ = split_records(load_records(args.data), TrainConfig.validation_fraction)  # held out in training
+        records = load_records(args.data)
+        if not args.all_trajectories:
+            records, _ = split_records(records, TrainConfig.validation_fraction)  # held out in training
         models = {"xpbd (defaults)": XpbdModel()}
         if calibrated is not None:
             models["xpbd (calibrated)"] = calibrated
         if args.checkpoint:
             models["gnn"] = load_checkpoint(args.checkpoint)
         actions = sum(len(r.actions) for r in records)
-        print(f"\nheld-out pick-and-places: {actions} of {len(records)} trajectories")
+        split = "every trajectory (test set)" if args.all_trajectories else "the training's held-out split"
+        print(f"\npick-and-places of {split}: {actions} of {len(records)} trajectories")
         print("| model | category | final mean vertex error (mm) | no motion (mm) | actions |\n|---|---|---|---|---|")
         for name, model in models.items():
             for category, row in validation_by_category(model, records).items():
