@@ -10,11 +10,13 @@ from medor_core.canonical import lying_pose
 from medor_core.corners import harris_corner_pixels
 from medor_core.topology import edge_lengths, unique_edges
 from medor_sim_bridge.episodes import (
+    ClothOutOfViewError,
     EpisodeParams,
     TestStateSpec,
     generate_test_states,
     load_test_states,
     random_initial_state,
+    random_pick,
     save_test_states,
 )
 from medor_sim_bridge.garments import make_garment
@@ -43,6 +45,14 @@ def test_harris_corners_of_a_square_mask_are_near_its_corners():
     assert len(corners)
     distance = np.min([np.abs(corners - c).max(axis=1) for c in ([10, 10], [10, 29], [29, 10], [29, 29])], axis=0)
     assert distance.max() <= 3
+
+
+def test_a_pick_with_no_cloth_in_view_says_so():
+    camera = PinholeCamera.top_down()
+    empty = np.zeros((camera.intrinsics.height, camera.intrinsics.width), bool)
+    depth = np.full(empty.shape, np.nan, np.float32)
+    with pytest.raises(ClothOutOfViewError, match="sees no cloth"):
+        random_pick(np.zeros((4, 3)), empty, depth, camera, np.random.default_rng(0), corner_probability=0.9)
 
 
 def test_initial_state_is_deterministic_per_seed():

@@ -43,7 +43,7 @@ from medor_core.dataset import (
 )
 from medor_core.types import CATEGORIES
 from medor_core.raycast import render
-from medor_sim_bridge.episodes import EpisodeParams, random_initial_state, random_pick
+from medor_sim_bridge.episodes import ClothOutOfViewError, EpisodeParams, random_initial_state, random_pick
 from medor_sim_bridge.garments import DEFAULT_RESOLUTION_M, downsample, make_garment
 from medor_sim_bridge.world import (
     PrimitiveParams,
@@ -116,8 +116,8 @@ def collect_trajectory(world, camera: PinholeCamera, config: CollectConfig, cate
                 record["action_planning_positions"].append(result.frames[:, planning.registration])
                 record["action_picker"].append(result.picker)
             arrays = {name: np.stack(values) for name, values in record.items()}
-        except SimulationDivergedError:
-            continue
+        except (SimulationDivergedError, ClothOutOfViewError):
+            continue  # the next attempt seed; ClothOutOfViewError: a pull left the garment out of view
         picked_planning = np.array([np.argmin(np.linalg.norm(planning.rest_positions - garment.rest_positions[v],
                                                              axis=1)) for v in arrays["picked_vertex"]])
         return Trajectory(
@@ -129,7 +129,8 @@ def collect_trajectory(world, camera: PinholeCamera, config: CollectConfig, cate
             picked_planning_vertex=picked_planning,
             **{k: arrays[k] for k in ("depth", "mask", "canonical_image", "sim_positions", "picked_vertex",
                                       "action_planning_positions", "action_picker")})
-    raise SimulationDivergedError(f"{category} trajectory {index}: diverged in all {config.max_attempts} attempts")
+    raise SimulationDivergedError(f"{category} trajectory {index}: diverged or left the camera's view in all "
+                                  f"{config.max_attempts} attempts")
 
 
 # --- collection ----------------------------------------------------------------------------------

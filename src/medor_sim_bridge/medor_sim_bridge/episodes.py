@@ -44,6 +44,10 @@ from medor_sim_bridge.garments import DEFAULT_RESOLUTION_M, Garment, make_garmen
 from medor_sim_bridge.world import ClothWorld, NothingToGrabError, PrimitiveParams
 
 
+class ClothOutOfViewError(RuntimeError):
+    """The camera sees no cloth (a pull took the garment out of its view): nothing to pick from."""
+
+
 @dataclass(frozen=True)
 class EpisodeParams:
     drop_height: float = 0.05  # m, lowest point above the table before a random drop
@@ -115,7 +119,10 @@ def goal_set(world: ClothWorld, garment: Garment, params: EpisodeParams) -> np.n
 def random_pick(positions: np.ndarray, mask: np.ndarray, depth: np.ndarray, camera: PinholeCamera,
                 rng: np.random.Generator, corner_probability: float) -> np.ndarray:
     """(3,) a cloth vertex of (V, 3) ``positions``: the one nearest the back-projection of a Harris
-    corner of the cloth ``mask`` (probability ``corner_probability``) or of a uniform cloth pixel."""
+    corner of the cloth ``mask`` (probability ``corner_probability``) or of a uniform cloth pixel.
+    Raises ``ClothOutOfViewError`` when the mask is empty."""
+    if not np.any(mask):
+        raise ClothOutOfViewError("the camera sees no cloth: no pixel to pick")
     corners = harris_corner_pixels(mask)
     pool = corners if len(corners) and rng.random() < corner_probability else np.argwhere(mask)
     row, column = pool[rng.integers(len(pool))]
@@ -211,7 +218,10 @@ def generate_test_state(world: ClothWorld, camera: PinholeCamera, spec: TestStat
     if spec.task == "flattening":  # a random drop: the flattened pose + random pulls rarely leaves C_0 / C_max
         params = replace(params, flat_probability=0.0)  # below 0.7 (measured: 1 in 6 attempts; drops 5 in 6)
     for _ in range(spec.params.max_attempts):
-        positions = random_initial_state(world, garment, camera, rng, params, primitive, goals[0])
+        try:
+            positions = random_initial_state(world, garment, camera, rng, params, primitive, goals[0])
+        except ClothOutOfViewError:
+            continue  # a random pull took the garment out of view: the next attempt
         coverage_0 = projected_area(positions, garment.faces)
         if spec.task != "flattening" or coverage_0 < spec.params.max_coverage_ratio * coverage_max:
             return TestState(spec.category, garment_seed, spec.resolution, positions.astype(np.float32),

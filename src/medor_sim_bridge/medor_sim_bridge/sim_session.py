@@ -53,6 +53,7 @@ from medor_core.workspace import (
 )
 from medor_core.raycast import render, visible_vertices
 from medor_sim_bridge.episodes import (
+    ClothOutOfViewError,
     EpisodeParams,
     flattened_pose,
     folded_in_half,
@@ -163,6 +164,9 @@ class SimSession:
                         random_initial_state(self.world, garment, self.camera, rng, params, self.config.primitive)
             except SimulationDivergedError as error:
                 return EpisodeResult(False, f"the initial state diverged: {error}")
+            except ClothOutOfViewError as error:
+                return EpisodeResult(False, f"the initial state's random pulls took the cloth out of view ({error}); "
+                                            "try another seed")
             self.episode = request
             self._save_state()
             return EpisodeResult(True, f"{self.garment.category} seed {self.garment.seed}, "
