@@ -10,12 +10,15 @@ PKG_METADATA := $(foreach p,$(PYTHON_PACKAGES),src/$(p)/setup.py src/$(p)/setup.
 # Tests and nodes share a 2-core machine: one torch/BLAS thread each (see README).
 export OMP_NUM_THREADS ?= 1
 
-# The CPU-sized GNN dynamics model shipped under models/ (see models/gnn_cpu.md): regenerates its
-# data and retrains it from scratch (resumable: rerun after an interruption).
-DYNAMICS_DATA := data/dynamics-cpu
+# The CPU-sized GNN dynamics model shipped under models/ (see models/gnn_cpu.md): one model for
+# every category, trained on the XPBD calibration's data (Shirt, Trousers; seed 0) and 24
+# trajectories of each of the five categories (seed 3: garments 3 000 000 + i, never evaluated on);
+# regenerates the data and retrains from scratch (resumable: rerun after an interruption).
+DYNAMICS_DATA := data/collect-s3
 DYNAMICS_RUN := runs/dynamics-cpu
-DYNAMICS_TRAJECTORIES ?= 60
-DYNAMICS_EPOCHS ?= 12
+DYNAMICS_TRAJECTORIES ?= 24
+DYNAMICS_EPOCHS ?= 30
+DYNAMICS_NOISE ?= 1e-3
 
 # Per-category XPBD parameters (src/medor_dynamics/config/xpbd_calibrated.yaml), fitted to recorded
 # simulator motion of training garments (seed 0; the evaluation's test garments are never used):
@@ -74,12 +77,13 @@ test: setup
 	$(PY) -m pytest
 
 dynamics-model: setup
-	$(VENV)/bin/medor-collect --out $(DYNAMICS_DATA) --categories Trousers --trajectories $(DYNAMICS_TRAJECTORIES) --workers 2 --seed 0
-	$(VENV)/bin/medor-train-dynamics --data $(DYNAMICS_DATA) --out $(DYNAMICS_RUN) --model cpu --epochs $(DYNAMICS_EPOCHS) --learning-rate 3e-4 --noise-std 3e-3 --seed 0 --threads 2
+	$(VENV)/bin/medor-collect --out $(XPBD_DATA) --categories Shirt Trousers --trajectories 120 60 --length 5 --workers 2 --seed 0
+	$(VENV)/bin/medor-collect --out $(DYNAMICS_DATA) --categories Trousers Shirt Dress Skirt Jumpsuit --trajectories $(DYNAMICS_TRAJECTORIES) --length 5 --workers 2 --seed 3
+	$(VENV)/bin/medor-train-dynamics --data $(XPBD_DATA) $(DYNAMICS_DATA) --out $(DYNAMICS_RUN) --model cpu --epochs $(DYNAMICS_EPOCHS) --batches-per-epoch 400 --learning-rate 3e-4 --noise-std $(DYNAMICS_NOISE) --seed 0 --threads 1
 	mkdir -p models && cp $(DYNAMICS_RUN)/model.pt models/gnn_cpu.pt && cp $(DYNAMICS_RUN)/metrics.json models/gnn_cpu_metrics.json && cp $(DYNAMICS_RUN)/loss.png models/gnn_cpu_loss.png
 
 xpbd-calibration: setup
-	$(VENV)/bin/medor-collect --out $(XPBD_DATA) --categories Shirt Trousers --trajectories 120 --length 5 --workers 2 --seed 0
+	$(VENV)/bin/medor-collect --out $(XPBD_DATA) --categories Shirt Trousers --trajectories 120 60 --length 5 --workers 2 --seed 0
 	$(VENV)/bin/medor-calibrate-xpbd --data $(XPBD_DATA) --trials $(XPBD_TRIALS) --train-actions 60 --out src/medor_dynamics/config/xpbd_calibrated.yaml
 
 perception-model: setup

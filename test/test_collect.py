@@ -64,6 +64,17 @@ def test_collection_resumes_after_a_kill_without_losing_or_duplicating(tmp_path)
     np.testing.assert_array_equal(trajectories[3].sim_positions, direct.sim_positions)
 
 
+def test_each_category_can_have_its_own_number_of_trajectories(tmp_path):
+    config = CollectConfig(trajectories=(2, 1), **{**TINY, "categories": ("Skirt", "Trousers")})
+    manifest = collect(tmp_path, config, progress=False)
+    assert manifest["complete"] and manifest["config"]["trajectories"] == [2, 1]
+    assert sorted((t.category, t.index) for t in read_dataset(tmp_path)) == [("Skirt", 0), ("Skirt", 1),
+                                                                               ("Trousers", 0)]
+    assert CollectConfig(trajectories=(3,), **TINY).trajectories == 3
+    with pytest.raises(ValueError, match="2 counts for 1 categories"):
+        CollectConfig(trajectories=(2, 1), **TINY)
+
+
 def test_resuming_with_other_settings_is_refused(tmp_path):
     collect(tmp_path, CollectConfig(trajectories=1, **TINY), progress=False)
     changed = CollectConfig(trajectories=1, **{**TINY, "length": 3})

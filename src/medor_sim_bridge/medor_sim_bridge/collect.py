@@ -58,7 +58,8 @@ class CollectConfig:
     """Everything that determines the data; stored in the manifest and checked on resume."""
 
     categories: tuple[str, ...] = ("Trousers",)
-    trajectories: int = 4000  # per category (paper: 4000 training, 400 test)
+    # per category (paper: 4000 training, 400 test): one count for all, or one per category
+    trajectories: int | tuple[int, ...] = 4000
     length: int = 5  # frames (and actions) per trajectory
     shard_size: int = 4
     seed: int = 0
@@ -71,12 +72,28 @@ class CollectConfig:
     num_random_actions: int = 2  # crumpling actions of the initial state
     max_attempts: int = 5  # a diverged trajectory is redone with the next attempt seed
 
+    def __post_init__(self) -> None:
+        if not isinstance(self.trajectories, int):
+            counts = tuple(int(n) for n in self.trajectories)
+            if len(counts) not in (1, len(self.categories)):
+                raise ValueError(f"trajectories: {len(counts)} counts for {len(self.categories)} categories; give one "
+                                 "count, or one per category")
+            object.__setattr__(self, "trajectories", counts[0] if len(counts) == 1 else counts)
+
+    def count(self, category: str) -> int:
+        """The number of trajectories of ``category``."""
+        if isinstance(self.trajectories, int):
+            return self.trajectories
+        return self.trajectories[self.categories.index(category)]
+
     def primitive(self) -> PrimitiveParams:
         return PrimitiveParams(move_steps=self.move_steps, settle_steps=self.settle_steps)
 
     def to_json(self) -> dict:
         data = asdict(self)
         data["categories"] = list(self.categories)
+        if not isinstance(self.trajectories, int):
+            data["trajectories"] = list(self.trajectories)
         return data
 
 
@@ -139,8 +156,9 @@ def _planned_shards(config: CollectConfig) -> list[tuple[str, int, int, int]]:
     """(category, shard, first index, count) for the whole collection."""
     plan = []
     for category in config.categories:
-        for shard, first in enumerate(range(0, config.trajectories, config.shard_size)):
-            plan.append((category, shard, first, min(config.shard_size, config.trajectories - first)))
+        count = config.count(category)
+        for shard, first in enumerate(range(0, count, config.shard_size)):
+            plan.append((category, shard, first, min(config.shard_size, count - first)))
     return plan
 
 
@@ -247,7 +265,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="Collect sharded, resumable cloth trajectories (medor-collect).")
     parser.add_argument("--out", required=True, help="dataset directory (resumed if it exists)")
     parser.add_argument("--categories", nargs="+", default=list(CollectConfig.categories), choices=CATEGORIES)
-    parser.add_argument("--trajectories", type=int, default=CollectConfig.trajectories, help="per category")
+    parser.add_argument("--trajectories", type=int, nargs="+", default=[CollectConfig.trajectories],
+                        help="per category: one count for all, or one per --categories entry")
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--preview", metavar="PNG", help="write a PNG strip of the first trajectory and exit")
     defaults = CollectConfig()
@@ -261,7 +280,9 @@ def main(argv: list[str] | None = None) -> int:
         preview(args.out, args.preview)
         print(f"wrote {args.preview}")
         return 0
-    config = CollectConfig(categories=tuple(args.categories), trajectories=args.trajectories, length=args.length,
+    if len(args.trajectories) not in (1, len(args.categories)):
+        parser.error(f"--trajectories: {len(args.trajectories)} counts for {len(args.categories)} categories")
+    config = CollectConfig(categories=tuple(args.categories), trajectories=tuple(args.trajectories), length=args.length,
                            shard_size=args.shard_size, seed=args.seed, backend=args.backend,
                            resolution=args.resolution, image_size=args.image_size, fov_deg=args.fov_deg,
                            move_steps=args.move_steps, settle_steps=args.settle_steps,
