@@ -11,8 +11,8 @@ learns to undo the velocity error and not the position's. The acceleration targe
 own ``acceleration_of`` (the inverse of the integrator it rolls out with) and the inputs its own
 ``features``. A batch holds ``batch_size`` samples of one trajectory (one mesh, so one disjoint
 graph); the network's forward runs in bfloat16 autocast unless ``autocast_bf16`` is off (CPU
-matrix products are 4-5x faster in bfloat16). Adam (paper: lr 1e-4, batch 16), ReduceLROnPlateau on the validation error (VCD: factor
-0.8, patience 3).
+matrix products are 4-5x faster in bfloat16). Adam (paper: lr 1e-4, batch 16), ReduceLROnPlateau
+on the validation error (VCD: factor 0.8, patience 3).
 
 Data: one or several ``medor-collect`` directories, any categories (the paper trains one model for
 all). Held out: the first ``validation_fraction`` of each category's trajectories in each directory
@@ -21,10 +21,11 @@ scored on the same recordings. Validation (every epoch): roll each held-out acti
 rollout engine from its first frame and report the mean vertex error of the final frame against the
 simulator, per category and over all held-out actions, beside "no motion" and (once, before the first
 epoch) the shipped calibrated XPBD. The normalisation statistics are fitted on the training set
-before the first epoch and saved in the checkpoint. ``checkpoint.pt`` (weights, optimiser, epoch, losses) is
-written atomically after every epoch; a restart resumes from it. With ``torchrun --nproc_per_node
-N`` each process trains on every N-th batch, data parallel as DDP does it (torch.distributed, gloo:
-parameters broadcast from rank 0, gradients all-reduced and averaged every step); rank 0 writes.
+before the first epoch and saved in the checkpoint. ``checkpoint.pt`` (weights, optimiser, epoch,
+losses, the XPBD baseline) is written atomically after every epoch; a restart resumes from it.
+With ``torchrun --nproc_per_node N`` each process trains on every N-th batch, data parallel as DDP
+does it (torch.distributed, gloo: parameters broadcast from rank 0, gradients all-reduced and
+averaged every step); rank 0 writes.
 Outputs in ``--out``: checkpoint.pt (the last epoch), model.pt (weights only, the epoch of the lowest
 validation error so far: model selection on the held-out split), metrics.json, loss.png.
 """
