@@ -22,7 +22,7 @@ from medor_dynamics.predictor import (
 )
 from medor_dynamics.xpbd import XpbdModel, XpbdParams
 from medor_sim_bridge.garments import downsample, make_garment
-from test_train_dynamics import dataset  # noqa: F401 (the fixture: 3 tiny Trousers trajectories)
+from test_train_dynamics import dataset, shirt_dataset  # noqa: F401 (fixtures: 3 Trousers, 2 Shirt trajectories)
 
 torch.set_num_threads(1)
 
@@ -48,6 +48,19 @@ def test_the_calibration_file_holds_the_best_trial_and_its_errors(calibration):
     else:
         assert section["params"] == {name: getattr(best, name) for name in FITTED_FIELDS}
         assert section["held_out_error_mm"] <= 0.95 * section["defaults_held_out_error_mm"] + 0.1
+
+
+def test_an_update_adds_categories_of_another_directory_and_keeps_the_others(calibration, shirt_dataset, tmp_path):
+    out = tmp_path / "both.yaml"
+    out.write_text(calibration.read_text())
+    assert main(["--data", str(shirt_dataset), "--out", str(out), "--trials", "2", "--train-actions", "1",
+                 "--update"]) == 0
+    document = yaml.safe_load(out.read_text())
+    before = yaml.safe_load(calibration.read_text())["categories"]["Trousers"]
+    assert document["categories"]["Trousers"]["params"] == before["params"]
+    assert document["categories"]["Shirt"]["data"] == [str(shirt_dataset)]
+    assert document["categories"]["Trousers"]["data"] == before["data"]
+    assert set(load_calibration(out)) == {"Trousers", "Shirt"}
 
 
 def test_the_shipped_calibration_loads_and_names_its_categories():

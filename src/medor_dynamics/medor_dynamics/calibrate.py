@@ -14,6 +14,11 @@ evaluation states. The result is one YAML file
 dynamics_node and the in-process planner read it through their ``xpbd_params_file`` parameter
 and use a category's section for meshes of that category (the defaults for the others).
 
+Several ``--data`` directories pool their trajectories (each directory's category split on its
+own, as the GNN's training does). ``--update`` keeps the sections of categories not calibrated now
+from an existing ``--out`` file, so categories recorded in different directories share one file;
+each section names the directories it was fitted on (``data``).
+
 Usage: ``medor-calibrate-xpbd --data data/collect-s0 --trials 40 --out models/xpbd_calibrated.yaml``
 """
 
@@ -99,8 +104,10 @@ def main(argv: list[str] | None = None) -> int:
     from medor_dynamics.xpbd import XpbdModel
 
     parser = argparse.ArgumentParser(prog="medor-calibrate-xpbd", description=__doc__.splitlines()[0])
-    parser.add_argument("--data", required=True, help="a medor-collect directory")
+    parser.add_argument("--data", required=True, nargs="+", help="medor-collect directories")
     parser.add_argument("--out", required=True, help="the YAML file to write")
+    parser.add_argument("--update", action="store_true",
+                        help="keep the other categories' sections of an existing --out file")
     parser.add_argument("--trials", type=int, default=40, help="random-search trials per category (trial 0: defaults)")
     parser.add_argument("--train-actions", type=int, default=60, help="training pick-and-places scored per trial")
     parser.add_argument("--categories", nargs="*", help="default: every category in the data")
@@ -111,14 +118,24 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     torch.set_num_threads(args.torch_threads)
     by_category: dict[str, list] = {}
-    for trajectory in read_dataset(args.data):
-        by_category.setdefault(trajectory.category, []).append(trajectory)
+    for directory in args.data:
+        for trajectory in read_dataset(directory):
+            by_category.setdefault(trajectory.category, []).append(trajectory)
     categories = args.categories or sorted(by_category)
     missing = [c for c in categories if c not in by_category]
     if missing:
         parser.error(f"--categories: {missing} have no trajectories in {args.data} (it has {sorted(by_category)})")
-    document = {"data": str(args.data), "trials": args.trials, "train_actions": args.train_actions,
+    document = {"data": list(args.data), "trials": args.trials, "train_actions": args.train_actions,
                 "min_gain": args.min_gain, "seed": args.seed, "categories": {}}
+    if args.update and Path(args.out).exists():
+        load_calibration(args.out)  # a broken file fails here, naming the field, before any work
+        previous = yaml.safe_load(Path(args.out).read_text())
+        earlier = previous.get("data", [])
+        earlier = [earlier] if isinstance(earlier, str) else list(earlier)
+        for category, section in previous["categories"].items():
+            if category not in categories:
+                document["categories"][category] = {**section, "data": section.get("data", earlier)}
+        document["data"] = list(dict.fromkeys(earlier + list(args.data)))
     for category in categories:
         held_out, training = split_records(records_of(by_category[category]), TrainConfig.validation_fraction)
         rng = np.random.default_rng([args.seed, len(category)])
@@ -135,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         chosen = XpbdParams() if kept_defaults else best
         actions = sum(len(r.actions) for r in held_out)
         document["categories"][category] = {
+            "data": list(args.data),
             "params": {name: getattr(chosen, name) for name in FITTED_FIELDS},
             "kept_defaults": bool(kept_defaults),
             "best_trial_params": {name: getattr(best, name) for name in FITTED_FIELDS},
