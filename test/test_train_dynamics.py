@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from medor_dynamics.gnn import load_checkpoint
-from medor_dynamics.train import MeshRecord, TrainConfig, load_records, random_walk_noise, split_records, train
+from medor_dynamics.train import (MeshRecord, TrainConfig, load_records, random_walk_noise, rotate_about_vertical,
+                                  sample_batch, split_records, train)
 from medor_sim_bridge.collect import CollectConfig, collect
 
 torch.set_num_threads(1)
@@ -43,6 +44,18 @@ def test_the_random_walk_noise_has_the_asked_std_on_the_last_velocity():
     velocities = noise[:, 1:] - noise[:, :-1]
     assert abs(velocities[:, -1].std().item() - 1e-3) < 5e-5
     assert abs(velocities[:, 0].std().item() - 1e-3 / 5**0.5) < 3e-5  # each step noise_std / sqrt(H)
+
+
+def test_turning_a_batch_about_the_vertical_keeps_heights_distances_and_the_release(dataset):
+    import numpy as np
+
+    record = load_records(dataset)[0]
+    batch = sample_batch(record, 2, 12, np.random.default_rng(0))
+    history, target, picked, picker = rotate_about_vertical(batch, 1.0)
+    torch.testing.assert_close(history[..., 2], batch[0][..., 2])
+    torch.testing.assert_close(target.norm(dim=-1), batch[1].norm(dim=-1))  # turned about the origin
+    assert torch.equal(torch.isfinite(picker[:, 0]), torch.isfinite(batch[3][:, 0])) and torch.equal(picked, batch[2])
+    assert not torch.allclose(history[..., :2], batch[0][..., :2])
 
 
 def test_each_category_of_each_directory_holds_out_its_first_trajectories():

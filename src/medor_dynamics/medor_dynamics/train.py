@@ -9,9 +9,10 @@ history's velocities whose last step has a std of ``noise_std`` metres per model
 free nodes' positions, with the target position moved by the last position noise, so the model
 learns to undo the velocity error and not the position's. The acceleration target is the model's
 own ``acceleration_of`` (the inverse of the integrator it rolls out with) and the inputs its own
-``features``. A batch holds ``batch_size`` samples of one trajectory (one mesh, so one disjoint
-graph); the network's forward runs in bfloat16 autocast unless ``autocast_bf16`` is off (CPU
-matrix products are 4-5x faster in bfloat16). Adam (paper: lr 1e-4, batch 16), ReduceLROnPlateau
+``features``. A sub-batch holds samples of one trajectory (one mesh, so one disjoint graph); a
+batch is ``trajectories_per_batch`` such sub-batches (their losses averaged), each turned about the
+vertical by a random angle (``yaw_augmentation``); the network's forward runs in bfloat16 autocast
+unless ``autocast_bf16`` is off (CPU matrix products are 4-5x faster in bfloat16). Adam (paper: lr 1e-4, batch 16), ReduceLROnPlateau
 on the validation error (VCD: factor 0.8, patience 3).
 
 Data: one or several ``medor-collect`` directories, any categories (the paper trains one model for
@@ -65,6 +66,13 @@ class TrainConfig:
     # the network's forward in bfloat16 autocast (features, loss and weights stay float32): 1.5x
     # faster per batch on the 2-core CPU, the same losses over the first 60 batches (measured)
     autocast_bf16: bool = True
+    # a batch's samples come from this many trajectories (a graph each, the losses averaged): batches of
+    # one trajectory share one pull direction, and the network chased their mean (a rollout from rest
+    # drifted 10 cm the same way whatever the pick; measured)
+    trajectories_per_batch: int = 4
+    # each sub-batch turned about the vertical by a random angle: cloth on a table behaves the same in
+    # every direction, the world-frame features do not know it
+    yaw_augmentation: bool = True
 
 
 @dataclass(frozen=True, eq=False)
@@ -146,6 +154,14 @@ def sample_batch(record: MeshRecord, history: int, size: int, rng: np.random.Gen
         picker.append(action.picker[t + 1])
     return (torch.from_numpy(np.stack(histories)), torch.from_numpy(np.stack(targets)),
             torch.tensor(picked), torch.from_numpy(np.stack(picker)))
+
+
+def rotate_about_vertical(batch, angle: float):
+    """A ``sample_batch`` batch turned by ``angle`` radians about the z axis (NaN picker stays NaN)."""
+    history, target, picked, picker = batch
+    c, s = np.cos(angle), np.sin(angle)
+    rotation = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=history.dtype)
+    return history @ rotation.T, target @ rotation.T, picked, picker @ rotation.T.to(picker.dtype)
 
 
 def random_walk_noise(shape: tuple, noise_std: float, generator: torch.Generator) -> torch.Tensor:
@@ -323,12 +339,20 @@ def train(data, out: str | Path, config: TrainConfig, progress: bool = True, xpb
         generator = torch.Generator().manual_seed(config.seed * 1000 + epoch)
         losses = []
         bar = tqdm(range(batches_per_epoch), desc=f"epoch {epoch + 1}/{config.epochs}", disable=not progress or rank)
+        parts = max(1, min(config.trajectories_per_batch, config.batch_size))
         for b in bar:
-            r = int(rng.integers(len(training)))
-            batch = sample_batch(training[r], model.history_length, config.batch_size, rng)
+            sub_batches = []
+            for part in range(parts):
+                r = int(rng.integers(len(training)))
+                size = config.batch_size // parts + (part < config.batch_size % parts)
+                batch = sample_batch(training[r], model.history_length, size, rng)
+                if config.yaw_augmentation:
+                    batch = rotate_about_vertical(batch, float(rng.uniform(0, 2 * np.pi)))
+                sub_batches.append((r, batch))
             if b % world != rank:
                 continue
-            loss = batch_loss(model, training[r], graphs[r], batch, config.noise_std, generator, config.autocast_bf16)
+            loss = sum(batch_loss(model, training[r], graphs[r], batch, config.noise_std, generator,
+                                  config.autocast_bf16) for r, batch in sub_batches) / len(sub_batches)
             optimizer.zero_grad()
             loss.backward()
             if distributed:
@@ -387,11 +411,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=defaults.seed)
     parser.add_argument("--threads", type=int, default=1, help="torch threads per process")
     parser.add_argument("--float32", action="store_true", help="no bfloat16 autocast of the network's forward")
+    parser.add_argument("--trajectories-per-batch", type=int, default=defaults.trajectories_per_batch)
+    parser.add_argument("--no-yaw-augmentation", action="store_true")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     config = TrainConfig(model=args.model, epochs=args.epochs, batch_size=args.batch_size,
                          learning_rate=args.learning_rate, noise_std=args.noise_std, seed=args.seed,
-                         batches_per_epoch=args.batches_per_epoch, autocast_bf16=not args.float32)
+                         batches_per_epoch=args.batches_per_epoch, autocast_bf16=not args.float32,
+                         trajectories_per_batch=args.trajectories_per_batch,
+                         yaw_augmentation=not args.no_yaw_augmentation)
     train(args.data, args.out, config)
     return 0
 
