@@ -15,20 +15,22 @@ from medor_sim_bridge.collect import CollectConfig, collect
 torch.set_num_threads(1)
 
 
+def tiny_collection(out, category: str, trajectories: int, length: int):
+    """A small real medor-collect directory (3 cm garments, short primitives) for training tests."""
+    collect(out, CollectConfig(categories=(category,), trajectories=trajectories, length=length,
+                               shard_size=trajectories, resolution=0.03, image_size=24, move_steps=20,
+                               settle_steps=10, num_random_actions=1), progress=False)
+    return out
+
+
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    out = tmp_path_factory.mktemp("dynamics-data")
-    collect(out, CollectConfig(categories=("Trousers",), trajectories=3, length=2, shard_size=3, resolution=0.03,
-                               image_size=24, move_steps=20, settle_steps=10, num_random_actions=1), progress=False)
-    return out
+    return tiny_collection(tmp_path_factory.mktemp("dynamics-data"), "Trousers", trajectories=3, length=2)
 
 
 @pytest.fixture(scope="module")
 def shirt_dataset(tmp_path_factory):
-    out = tmp_path_factory.mktemp("dynamics-data-shirt")
-    collect(out, CollectConfig(categories=("Shirt",), trajectories=2, length=1, shard_size=2, resolution=0.03,
-                               image_size=24, move_steps=20, settle_steps=10, num_random_actions=1), progress=False)
-    return out
+    return tiny_collection(tmp_path_factory.mktemp("dynamics-data-shirt"), "Shirt", trajectories=2, length=1)
 
 
 def test_samples_come_from_the_planning_mesh_motion(dataset):

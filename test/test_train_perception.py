@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import torch
 
-from medor_sim_bridge.collect import CollectConfig, collect
+from test_train_dynamics import tiny_collection
 
 torch.set_num_threads(1)
 
@@ -26,10 +26,7 @@ TRAIN = ("from medor_perception.frames import FrameConfig; from medor_perception
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    out = tmp_path_factory.mktemp("perception-data")
-    collect(out, CollectConfig(categories=("Shirt",), trajectories=4, length=3, shard_size=4, resolution=0.03,
-                               image_size=24, move_steps=20, settle_steps=10, num_random_actions=1), progress=False)
-    return out
+    return tiny_collection(tmp_path_factory.mktemp("perception-data"), "Shirt", trajectories=4, length=3)
 
 
 def run(dataset, out, stage1: int, stage2: int) -> subprocess.Popen:
