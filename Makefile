@@ -21,8 +21,9 @@ DYNAMICS_EPOCHS ?= 30
 DYNAMICS_NOISE ?= 1e-3
 
 # Per-category XPBD parameters (src/medor_dynamics/config/xpbd_calibrated.yaml), fitted to recorded
-# simulator motion of training garments (seed 0; the evaluation's test garments are never used):
-# collects the data (resumable) and runs the random search.
+# simulator motion of training garments (Shirt, Trousers: seed 0; Dress, Skirt, Jumpsuit: the
+# dynamics data, seed 3; the evaluation's test garments are never used): collects the data
+# (resumable) and runs the random search.
 XPBD_DATA := data/collect-s0
 XPBD_TRIALS ?= 40
 
@@ -85,6 +86,8 @@ dynamics-model: setup
 xpbd-calibration: setup
 	$(VENV)/bin/medor-collect --out $(XPBD_DATA) --categories Shirt Trousers --trajectories 120 60 --length 5 --workers 2 --seed 0
 	$(VENV)/bin/medor-calibrate-xpbd --data $(XPBD_DATA) --trials $(XPBD_TRIALS) --train-actions 60 --out src/medor_dynamics/config/xpbd_calibrated.yaml
+	$(VENV)/bin/medor-collect --out $(DYNAMICS_DATA) --categories Trousers Shirt Dress Skirt Jumpsuit --trajectories $(DYNAMICS_TRAJECTORIES) --length 5 --workers 2 --seed 3
+	$(VENV)/bin/medor-calibrate-xpbd --data $(DYNAMICS_DATA) --categories Dress Skirt Jumpsuit --trials $(XPBD_TRIALS) --train-actions 60 --update --out src/medor_dynamics/config/xpbd_calibrated.yaml
 
 perception-model: setup
 	$(VENV)/bin/medor-collect --out $(PERCEPTION_DATA) --categories $(CATEGORY) --trajectories $(PERCEPTION_TRAJECTORIES) --workers 2 --seed 0

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -63,7 +65,7 @@ def test_rollout_steps_run_the_trained_network_in_float32_and_close_to_it_in_bfl
     graph, constants, history = batch_inputs(model, mesh)
     picked, picker = torch.tensor([0, 5, 9]), history[:, -1, [0, 5, 9]].diagonal().T + 0.01
     with torch.no_grad():
-        inputs = model.features(history, picked, constants)
+        inputs = model.features(model.seen_history(history, picked, picker), picked, constants)
         expected = model.output_normalizer.inverse(model(inputs))
         full = model.step(history, picked, picker, constants)
         half = model.step(history, picked, picker, {**constants, "dtype": torch.bfloat16})
@@ -113,6 +115,17 @@ def test_the_picked_flag_marks_only_the_candidates_that_still_hold_the_cloth(mes
     torch.testing.assert_close(inputs.nodes[:, -1], 1.0 - inputs.nodes[:, -2])
     everyone = model.features(history, picked, constants)
     assert everyone.nodes[:, -2].sum() == 3
+
+
+def test_the_network_sees_the_picked_node_at_this_step_s_picker_position(mesh):
+    model = GnnDynamics(CONFIGS["tiny"])
+    _, _, history = batch_inputs(model, mesh, k=2)
+    picker = torch.tensor([[0.1, 0.0, 0.05], [0.0, 0.1, 0.02]])
+    seen = model.seen_history(history, torch.tensor([4, 9]), picker, holding=torch.tensor([True, False]))
+    torch.testing.assert_close(seen[0, -1, 4], picker[0])
+    assert torch.equal(seen[1], history[1]) and torch.equal(seen[:, :-1], history[:, :-1])
+    legacy = GnnDynamics(dataclasses.replace(CONFIGS["tiny"], picker_moves_first=False))
+    assert legacy.seen_history(history, torch.tensor([4, 9]), picker) is history
 
 
 def test_the_picked_node_follows_the_picker(mesh):

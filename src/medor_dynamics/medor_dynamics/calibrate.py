@@ -152,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         chosen = XpbdParams() if kept_defaults else best
         actions = sum(len(r.actions) for r in held_out)
         document["categories"][category] = {
-            "data": list(args.data),
+            "data": list(args.data), "trials": args.trials, "train_actions": len(subset_actions(subset)),
             "params": {name: getattr(chosen, name) for name in FITTED_FIELDS},
             "kept_defaults": bool(kept_defaults),
             "best_trial_params": {name: getattr(best, name) for name in FITTED_FIELDS},
@@ -167,6 +167,11 @@ def main(argv: list[str] | None = None) -> int:
         _write_atomically(Path(args.out), "# medor-calibrate-xpbd output: XPBD parameters per category, fitted to "
                           "recorded simulator motion\n" + yaml.safe_dump(document, sort_keys=False))
     return 0
+
+
+def subset_actions(records: list) -> list:
+    """Every action of ``records``."""
+    return [a for r in records for a in r.actions]
 
 
 def _action_subset(records: list, count: int, rng: np.random.Generator) -> list:

@@ -39,6 +39,12 @@ class GnnConfig:
     history: int = 5  # velocities in the node input (VCD: 5)
     collision_radius: float = COLLISION_RADIUS_M
     dt: float = 0.05  # s per model step
+    # the picked node is moved to this step's picker position before the network sees the history
+    # (``seen_history``), so its last velocity is the picker's current one: without it the network
+    # learns the pull's direction one step late and must guess it at the first step (a rollout from
+    # rest then drifted 10-15 cm in one direction whatever the pick, measured). Checkpoints without
+    # the field predate it and load with False.
+    picker_moves_first: bool = True
 
     @property
     def node_features(self) -> int:
@@ -211,7 +217,8 @@ class GnnDynamics(nn.Module):
         """history: (K, H + 1, N, 3) positions, newest last; picked: (K,); picker: (K, 3) or None.
         Returns (K, N, 3) positions one model step later."""
         k, _, n, _ = history.shape
-        inputs = self.features(history, picked if picker is not None else None, constants)
+        seen = self.seen_history(history, picked, picker) if picker is not None else history
+        inputs = self.features(seen, picked if picker is not None else None, constants)
         dtype = constants["dtype"]
         normalized = self.inference_network(dtype)(
             self.node_normalizer(inputs.nodes).to(dtype), self.edge_normalizer(inputs.edges).to(dtype),
@@ -221,6 +228,20 @@ class GnnDynamics(nn.Module):
         if picker is not None:
             positions[torch.arange(k, device=positions.device), picked] = picker.to(positions.dtype)
         return positions
+
+    def seen_history(self, history: torch.Tensor, picked: torch.Tensor, picker_next: torch.Tensor,
+                     holding: torch.Tensor | None = None) -> torch.Tensor:
+        """The (K, H + 1, N, 3) history the network sees: with ``picker_moves_first``, each holding
+        candidate's picked node already at its (K, 3) next picker position (training and rollouts
+        both build their inputs with this)."""
+        if not self.config.picker_moves_first:
+            return history
+        rows = torch.arange(history.shape[0], device=history.device)
+        if holding is not None:
+            rows, picked, picker_next = rows[holding], picked[holding], picker_next[holding]
+        seen = history.clone()
+        seen[rows, -1, picked] = picker_next.to(history.dtype)
+        return seen
 
     # -- the integrator and its inverse (the only place either is written) -----------------------
     def integrate(self, history: torch.Tensor, acceleration: torch.Tensor) -> torch.Tensor:
@@ -312,7 +333,7 @@ def load_checkpoint(path, device: str = "cpu") -> GnnDynamics:
         if field not in payload:
             raise ValueError(f"{path}: checkpoint has no '{field}' field")
     try:
-        config = GnnConfig(**payload["config"])
+        config = GnnConfig(**{"picker_moves_first": False, **payload["config"]})
     except TypeError as error:
         raise ValueError(f"{path}: field 'config' is invalid: {error}") from None
     model = GnnDynamics(config)

@@ -190,7 +190,8 @@ def batch_loss(model: GnnDynamics, record: MeshRecord, graph, batch, noise_std: 
     noise = random_walk_noise(history.shape, noise_std, generator) * free[:, None, :, None]
     noisy = history + noise
     constants = model.prepare(graph, record.faces, record.rest, k, torch.device("cpu"), torch.float32)
-    inputs = model.features(noisy, picked, constants, holding)
+    inputs = model.features(model.seen_history(noisy, picked, target[torch.arange(k), picked], holding), picked,
+                            constants, holding)
     # GNS: the target moves with the last position noise, so only the velocity noise is corrected
     expected = model.output_normalizer(model.acceleration_of(noisy, target + noise[:, -1]))
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast_bf16):
@@ -206,7 +207,8 @@ def fit_normalizers(model: GnnDynamics, records, graphs, config: TrainConfig, rn
         constants = model.prepare(graphs[r], records[r].faces, records[r].rest, len(history), torch.device("cpu"),
                                   torch.float32)
         holding = torch.isfinite(picker[:, 0])
-        inputs = model.features(history, picked, constants, holding)
+        seen = model.seen_history(history, picked, target[torch.arange(len(history)), picked], holding)
+        inputs = model.features(seen, picked, constants, holding)
         nodes.append(inputs.nodes)
         edges.append(inputs.edges)
         free = free_nodes(len(history), history.shape[2], picked, holding)
