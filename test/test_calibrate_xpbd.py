@@ -65,7 +65,7 @@ def test_an_update_adds_categories_of_another_directory_and_keeps_the_others(cal
 
 def test_the_shipped_calibration_loads_and_names_its_categories():
     table = load_calibration(resolve_xpbd_params_file(XPBD_CALIBRATION))
-    assert {"Shirt", "Trousers"} <= set(table)
+    assert set(table) == {"Shirt", "Trousers", "Dress", "Skirt", "Jumpsuit"}
 
 
 def test_the_predictor_uses_a_category_s_fitted_parameters_and_the_defaults_for_others(calibration):

@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         earlier = [earlier] if isinstance(earlier, str) else list(earlier)
         for category, section in previous["categories"].items():
             if category not in categories:
-                document["categories"][category] = {**section, "data": section.get("data", earlier)}
+                document["categories"][category] = {**section, "data": list(section.get("data", earlier))}
         document["data"] = list(dict.fromkeys(earlier + list(args.data)))
     for category in categories:
         held_out, training = split_records(records_of(by_category[category]), TrainConfig.validation_fraction)
