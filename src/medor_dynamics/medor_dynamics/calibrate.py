@@ -99,8 +99,7 @@ def _write_atomically(path: Path, text: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     from tqdm import tqdm
 
-    from medor_core.dataset import read_dataset
-    from medor_dynamics.train import TrainConfig, records_of, split_records, validation_error
+    from medor_dynamics.train import TrainConfig, load_records, split_records, validation_error
     from medor_dynamics.xpbd import XpbdModel
 
     parser = argparse.ArgumentParser(prog="medor-calibrate-xpbd", description=__doc__.splitlines()[0])
@@ -117,14 +116,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--torch-threads", type=int, default=1)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.torch_threads)
-    by_category: dict[str, list] = {}
-    for directory in args.data:
-        for trajectory in read_dataset(directory):
-            by_category.setdefault(trajectory.category, []).append(trajectory)
-    categories = args.categories or sorted(by_category)
-    missing = [c for c in categories if c not in by_category]
+    # held out per category of each directory, as medor-train-dynamics holds out
+    held_out_all, training_all = split_records(load_records(args.data), TrainConfig.validation_fraction)
+    present = sorted({record.category for record in training_all})
+    categories = args.categories or present
+    missing = [c for c in categories if c not in present]
     if missing:
-        parser.error(f"--categories: {missing} have no trajectories in {args.data} (it has {sorted(by_category)})")
+        parser.error(f"--categories: {missing} have no trajectories in {args.data} (it has {present})")
     document = {"data": list(args.data), "trials": args.trials, "train_actions": args.train_actions,
                 "min_gain": args.min_gain, "seed": args.seed, "categories": {}}
     if args.update and Path(args.out).exists():
@@ -137,7 +135,8 @@ def main(argv: list[str] | None = None) -> int:
                 document["categories"][category] = {**section, "data": list(section.get("data", earlier))}
         document["data"] = list(dict.fromkeys(earlier + list(args.data)))
     for category in categories:
-        held_out, training = split_records(records_of(by_category[category]), TrainConfig.validation_fraction)
+        held_out = [record for record in held_out_all if record.category == category]
+        training = [record for record in training_all if record.category == category]
         rng = np.random.default_rng([args.seed, len(category)])
         subset = _action_subset(training, args.train_actions, rng)
         trials = [XpbdParams()] + [draw_params(rng) for _ in range(args.trials - 1)]
@@ -152,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
         chosen = XpbdParams() if kept_defaults else best
         actions = sum(len(r.actions) for r in held_out)
         document["categories"][category] = {
-            "data": list(args.data), "trials": args.trials, "train_actions": len(subset_actions(subset)),
+            "data": list(args.data), "trials": args.trials, "train_actions": sum(len(r.actions) for r in subset),
             "params": {name: getattr(chosen, name) for name in FITTED_FIELDS},
             "kept_defaults": bool(kept_defaults),
             "best_trial_params": {name: getattr(best, name) for name in FITTED_FIELDS},
@@ -167,11 +166,6 @@ def main(argv: list[str] | None = None) -> int:
         _write_atomically(Path(args.out), "# medor-calibrate-xpbd output: XPBD parameters per category, fitted to "
                           "recorded simulator motion\n" + yaml.safe_dump(document, sort_keys=False))
     return 0
-
-
-def subset_actions(records: list) -> list:
-    """Every action of ``records``."""
-    return [a for r in records for a in r.actions]
 
 
 def _action_subset(records: list, count: int, rng: np.random.Generator) -> list:

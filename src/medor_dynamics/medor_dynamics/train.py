@@ -12,8 +12,8 @@ own ``acceleration_of`` (the inverse of the integrator it rolls out with) and th
 ``features``. A sub-batch holds samples of one trajectory (one mesh, so one disjoint graph); a
 batch is ``trajectories_per_batch`` such sub-batches (their losses averaged), each turned about the
 vertical by a random angle (``yaw_augmentation``); the network's forward runs in bfloat16 autocast
-unless ``autocast_bf16`` is off (CPU matrix products are 4-5x faster in bfloat16). Adam (paper: lr 1e-4, batch 16), ReduceLROnPlateau
-on the validation error (VCD: factor 0.8, patience 3).
+unless ``autocast_bf16`` is off (CPU matrix products are 4-5x faster in bfloat16). Adam (paper: lr
+1e-4, batch 16), ReduceLROnPlateau on the validation error (VCD: factor 0.8, patience 3).
 
 Data: one or several ``medor-collect`` directories, any categories (the paper trains one model for
 all). Held out: the first ``validation_fraction`` of each category's trajectories in each directory
@@ -34,6 +34,7 @@ validation error so far: model selection on the held-out split), metrics.json, l
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import sys
@@ -104,11 +105,15 @@ def records_of(trajectories) -> list[MeshRecord]:
     return records
 
 
+def as_directories(data) -> list[str]:
+    """One ``medor-collect`` directory or a list of them, as a list of strings."""
+    return [str(data)] if isinstance(data, (str, Path)) else [str(d) for d in data]
+
+
 def load_records(directories) -> list[MeshRecord]:
     """Records of one ``medor-collect`` directory or of a list of them, in that order."""
-    directories = [directories] if isinstance(directories, (str, Path)) else list(directories)
     records = []
-    for directory in directories:
+    for directory in as_directories(directories):
         found = records_of(read_dataset(directory))
         if not found:
             raise ValueError(f"{directory}: no trajectories")
@@ -128,15 +133,10 @@ def split_records(records: list[MeshRecord], validation_fraction: float) -> tupl
     list of several directories is split directory by directory, as ``load_records`` concatenates
     them: a directory's category group is a contiguous run of records)."""
     validation, training = [], []
-    start = 0
-    while start < len(records):
-        stop = start
-        while stop < len(records) and records[stop].category == records[start].category:
-            stop += 1
-        held, kept = split_group(records[start:stop], validation_fraction)
+    for _, group in itertools.groupby(records, key=lambda record: record.category):
+        held, kept = split_group(list(group), validation_fraction)
         validation += held
         training += kept
-        start = stop
     return validation, training
 
 
@@ -189,9 +189,7 @@ def batch_loss(model: GnnDynamics, record: MeshRecord, graph, batch, noise_std: 
     free = free_nodes(k, n, picked, holding)
     noise = random_walk_noise(history.shape, noise_std, generator) * free[:, None, :, None]
     noisy = history + noise
-    constants = model.prepare(graph, record.faces, record.rest, k, torch.device("cpu"), torch.float32)
-    inputs = model.features(model.seen_history(noisy, picked, target[torch.arange(k), picked], holding), picked,
-                            constants, holding)
+    inputs = sample_inputs(model, record, graph, noisy, target, picked, holding)
     # GNS: the target moves with the last position noise, so only the velocity noise is corrected
     expected = model.output_normalizer(model.acceleration_of(noisy, target + noise[:, -1]))
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast_bf16):
@@ -199,16 +197,24 @@ def batch_loss(model: GnnDynamics, record: MeshRecord, graph, batch, noise_std: 
     return ((predicted - expected) ** 2)[free].mean()
 
 
+def sample_inputs(model: GnnDynamics, record: MeshRecord, graph, history: torch.Tensor, target: torch.Tensor,
+                  picked: torch.Tensor, holding: torch.Tensor):
+    """The network's raw inputs (``GraphInputs``) for a (B, H + 1, M, 3) history of ``record``: the
+    history as the network sees it (``seen_history``: a holding picker's vertex already at its (B, M,
+    3) ``target`` position) through the model's ``features``."""
+    k = history.shape[0]
+    constants = model.prepare(graph, record.faces, record.rest, k, torch.device("cpu"), torch.float32)
+    seen = model.seen_history(history, picked, target[torch.arange(k), picked], holding)
+    return model.features(seen, picked, constants, holding)
+
+
 def fit_normalizers(model: GnnDynamics, records, graphs, config: TrainConfig, rng) -> None:
     nodes, edges, outputs = [], [], []
     for _ in range(min(config.max_normalizer_batches, 20 * len(records))):
         r = int(rng.integers(len(records)))
         history, target, picked, picker = sample_batch(records[r], model.history_length, config.batch_size, rng)
-        constants = model.prepare(graphs[r], records[r].faces, records[r].rest, len(history), torch.device("cpu"),
-                                  torch.float32)
         holding = torch.isfinite(picker[:, 0])
-        seen = model.seen_history(history, picked, target[torch.arange(len(history)), picked], holding)
-        inputs = model.features(seen, picked, constants, holding)
+        inputs = sample_inputs(model, records[r], graphs[r], history, target, picked, holding)
         nodes.append(inputs.nodes)
         edges.append(inputs.edges)
         free = free_nodes(len(history), history.shape[2], picked, holding)
@@ -290,9 +296,9 @@ def xpbd_baseline(validation: list[MeshRecord]) -> dict[str, dict]:
     return validation_by_category(make_model("xpbd", xpbd_params_file=XPBD_CALIBRATION), validation)
 
 
-def overall(table: dict[str, dict]) -> float:
-    """Mean over every held-out action of a ``validation_by_category`` table."""
-    return float(sum(v["error_m"] * v["actions"] for v in table.values()) / sum(v["actions"] for v in table.values()))
+def overall(table: dict[str, dict], key: str = "error_m") -> float:
+    """Mean of ``key`` over every held-out action of a ``validation_by_category`` table."""
+    return float(sum(v[key] * v["actions"] for v in table.values()) / sum(v["actions"] for v in table.values()))
 
 
 def train(data, out: str | Path, config: TrainConfig, progress: bool = True, xpbd: bool = True) -> list[dict]:
@@ -366,9 +372,7 @@ def train(data, out: str | Path, config: TrainConfig, progress: bool = True, xpb
             losses.append(loss.item())
             bar.set_postfix(loss=f"{np.mean(losses):.4f}")
         by_category = validation_by_category(model, validation)
-        val_error = overall(by_category)
-        still = float(sum(v["no_motion_m"] * v["actions"] for v in by_category.values())
-                      / sum(v["actions"] for v in by_category.values()))
+        val_error, still = overall(by_category), overall(by_category, "no_motion_m")
         scheduler.step(val_error)
         metrics.append({"epoch": epoch + 1, "train_loss": float(np.mean(losses)), "val_error_m": val_error,
                         "no_motion_error_m": still,
@@ -382,9 +386,8 @@ def train(data, out: str | Path, config: TrainConfig, progress: bool = True, xpb
             if val_error <= min(m["val_error_m"] for m in metrics):  # model.pt: the best validation epoch
                 save_checkpoint(out / "model.pt", model)
             tmp = out / ".metrics.json.tmp"
-            data_dirs = [str(data)] if isinstance(data, (str, Path)) else [str(d) for d in data]
-            tmp.write_text(json.dumps({"config": config.__dict__, "data": data_dirs, "baselines": baselines,
-                                       "epochs": metrics}, indent=1))
+            tmp.write_text(json.dumps({"config": config.__dict__, "data": as_directories(data),
+                                       "baselines": baselines, "epochs": metrics}, indent=1))
             os.replace(tmp, out / "metrics.json")
             plot_losses(out / "loss.png", metrics, overall(baselines["xpbd"]) if "xpbd" in baselines else None)
             if progress:
