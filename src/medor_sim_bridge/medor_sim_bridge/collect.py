@@ -280,13 +280,14 @@ def main(argv: list[str] | None = None) -> int:
         preview(args.out, args.preview)
         print(f"wrote {args.preview}")
         return 0
-    if len(args.trajectories) not in (1, len(args.categories)):
-        parser.error(f"--trajectories: {len(args.trajectories)} counts for {len(args.categories)} categories")
-    config = CollectConfig(categories=tuple(args.categories), trajectories=tuple(args.trajectories), length=args.length,
-                           shard_size=args.shard_size, seed=args.seed, backend=args.backend,
-                           resolution=args.resolution, image_size=args.image_size, fov_deg=args.fov_deg,
-                           move_steps=args.move_steps, settle_steps=args.settle_steps,
-                           num_random_actions=args.num_random_actions)
+    try:  # CollectConfig checks that there is one count, or one per category
+        config = CollectConfig(categories=tuple(args.categories), trajectories=tuple(args.trajectories),
+                               length=args.length, shard_size=args.shard_size, seed=args.seed, backend=args.backend,
+                               resolution=args.resolution, image_size=args.image_size, fov_deg=args.fov_deg,
+                               move_steps=args.move_steps, settle_steps=args.settle_steps,
+                               num_random_actions=args.num_random_actions)
+    except ValueError as error:
+        parser.error(f"--{error}")
     start = time.perf_counter()
     manifest = collect(args.out, config, args.workers)
     print(f"medor-collect: {manifest['trajectories']} trajectories in {len(manifest['shards'])} shards at "
