@@ -313,7 +313,7 @@ def test_sigterm_ends_each_node_cleanly_leaving_no_child_behind(name, overrides,
         if process.poll() is None:
             process.kill()
     assert process.returncode == 0, output
-    assert threads > 1  # it had its worker and executor threads, and they ended with it
+    assert threads > 1  # it had its DDS and executor threads (the worker starts with a first job), and they ended with it
     for child in children:
         assert not os.path.exists(f"/proc/{child}"), f"child {child} of {name} outlived it"
     assert "Traceback" not in output, output

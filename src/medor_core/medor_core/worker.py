@@ -6,6 +6,10 @@ A callback submits a job and returns; the worker runs jobs one at a time in subm
 coroutine when the job is done. ``stop()`` (called from ``destroy_node``, before the node closes
 what the jobs use) sets ``stopping`` for jobs that check it between steps, cancels jobs not started
 and joins the thread.
+
+The thread starts with the first job, not with the worker: a node whose constructor is cut short
+(SIGINT while it starts: rclpy shuts the context down and the constructor raises) never reaches
+``destroy_node``, and a non-daemon thread started there would keep the process alive for ever.
 """
 
 from __future__ import annotations
@@ -24,18 +28,28 @@ class Worker:
     """One named, non-daemon thread running submitted jobs in order."""
 
     def __init__(self, name: str):
+        self.name = name
         self.stopping = threading.Event()
         self._jobs: queue.Queue = queue.Queue()
-        self._thread = threading.Thread(target=self._run, name=name)
-        self._thread.start()
+        self._thread: threading.Thread | None = None  # started by the first submit
+        self._lock = threading.Lock()
 
     def submit(self, function: Callable, *args) -> concurrent.futures.Future:
         future: concurrent.futures.Future = concurrent.futures.Future()
-        if self.stopping.is_set():
-            future.cancel()
-        else:
+        with self._lock:
+            if self.stopping.is_set():
+                future.cancel()
+                return future
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name=self.name)
+                self._thread.start()
             self._jobs.put((future, function, args))
         return future
+
+    @property
+    def started(self) -> bool:
+        """Whether the thread was started (by a first job)."""
+        return self._thread is not None
 
     def pending(self) -> int:
         """Jobs submitted and not started yet."""
@@ -58,10 +72,14 @@ class Worker:
     def stop(self, timeout: float | None = 30.0) -> bool:
         """Stop taking jobs, cancel the queued ones, let the running one see ``stopping``, join.
         Returns whether the thread ended within ``timeout``."""
-        self.stopping.set()
+        with self._lock:
+            self.stopping.set()
+            thread = self._thread
+        if thread is None:
+            return True
         self._jobs.put(_STOP)
-        self._thread.join(timeout)
-        return not self._thread.is_alive()
+        thread.join(timeout)
+        return not thread.is_alive()
 
 
 def await_job(executor, worker: Worker, function: Callable, *args) -> rclpy.task.Future:

@@ -1,0 +1,89 @@
+"""run_node and Worker: a node ends cleanly on SIGINT or SIGTERM at any moment of its life, its
+constructor included, and leaves no thread behind."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+import threading
+
+from medor_core.worker import Worker
+
+# A node built like the real ones (a worker created before its service, timer and publisher, stopped
+# by destroy_node), started once and signalled after 0.5 s, then started and signalled 100 times in
+# the same process at a random moment of its first 40 ms: the signal lands in the constructor, between the executor's checks or in a callback.
+SIGNAL_AT_RANDOM_MOMENTS = textwrap.dedent("""
+    import os, random, signal, sys, threading
+    import rclpy
+    from rclpy.node import Node as RosNode
+    from std_srvs.srv import Trigger
+    from std_msgs.msg import String
+    from medor_core.node_main import run_node
+    from medor_core.worker import Worker
+
+    class Node(RosNode):
+        def __init__(self, argv):
+            super().__init__("signalled")
+            self.worker = Worker("signalled worker")
+            self.create_service(Trigger, "signalled_trigger", lambda request, response: response)
+            self.create_timer(0.002, lambda: self.worker.submit(sum, (1, 2)))
+            self.create_publisher(String, "signalled_topic", 1).publish(String(data="up"))
+
+        def destroy_node(self):
+            self.worker.stop()
+            return super().destroy_node()
+
+    random.seed(20261217)
+    which = getattr(signal, sys.argv[1])
+    # one run signalled well after its start first: it imports what the node loads lazily (message
+    # type support, executor internals); an import cut short by a signal cannot be redone in the same
+    # process ("cannot load module more than once per process"), which a real node never tries
+    threading.Timer(0.5, os.kill, (os.getpid(), which)).start()
+    assert run_node(Node, "signalled", ["signalled"]) == 0
+    failures = []
+    for attempt in range(100):
+        timer = threading.Timer(random.uniform(0.0, 0.04), os.kill, (os.getpid(), which))
+        timer.start()
+        try:
+            code = run_node(Node, "signalled", ["signalled"])
+        except BaseException as error:
+            code = f"{type(error).__name__}: {error}"
+        try:
+            timer.join()
+        except KeyboardInterrupt:  # known, not fixed: rclpy passes SIGINT on to Python after its shutdown,
+            pass                   # so its KeyboardInterrupt can land after run_node returned
+        if code != 0:
+            failures.append(code)
+    print("failures", len(failures), failures[:3], flush=True)
+    print("threads left", [t.name for t in threading.enumerate() if t.name == "signalled worker"])
+""")
+
+
+def test_a_worker_starts_its_thread_with_the_first_job_and_stop_joins_it():
+    idle = Worker("never used")
+    assert not idle.started
+    assert idle.stop(timeout=1.0)  # nothing to join: a node cut short in its constructor ends at once
+
+    worker = Worker("used")
+    order: list[int] = []
+    futures = [worker.submit(order.append, i) for i in range(5)]
+    assert worker.started
+    assert [future.result(timeout=10.0) for future in futures] == [None] * 5
+    assert order == [0, 1, 2, 3, 4]
+    assert worker.stop(timeout=10.0)
+    assert not any(thread.name == "used" for thread in threading.enumerate())
+    assert worker.submit(order.append, 5).cancelled()  # a stopped worker takes no more jobs
+
+
+def test_a_signal_at_any_moment_of_a_nodes_start_ends_it_quietly_and_leaves_no_thread():
+    # Before run_node took an RCLError from the shut-down context for the shutdown it is, 7 of 100
+    # SIGTERMs ended in a traceback; before the worker started with its first job, a constructor cut
+    # short left the worker's thread running and the process never exited.
+    for signal_name in ("SIGTERM", "SIGINT"):
+        done = subprocess.run([sys.executable, "-c", SIGNAL_AT_RANDOM_MOMENTS, signal_name],
+                              capture_output=True, text=True, timeout=120)  # 3 s each here; a thread left behind hangs it
+        assert done.returncode == 0, done.stdout + done.stderr
+        assert "failures 0 " in done.stdout, done.stdout + done.stderr
+        assert "threads left []" in done.stdout, done.stdout
+        assert "Traceback" not in done.stderr, done.stderr
