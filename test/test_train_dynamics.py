@@ -8,8 +8,11 @@ import pytest
 import torch
 
 from medor_dynamics.gnn import load_checkpoint
-from medor_dynamics.train import (MeshRecord, TrainConfig, load_records, random_walk_noise, rotate_about_vertical,
-                                  sample_batch, split_records, train)
+from medor_dynamics.gnn import CONFIGS, GnnDynamics
+from medor_dynamics.graph import mesh_graph
+from medor_dynamics.train import (MeshRecord, TrainConfig, batch_loss, fit_normalizers, load_records, random_walk_noise,
+                                  rollout_loss, rotate_about_vertical, sample_batch, sample_windows, split_records,
+                                  train)
 from medor_sim_bridge.collect import CollectConfig, collect
 
 torch.set_num_threads(1)
@@ -85,3 +88,68 @@ def test_a_tiny_training_run_lowers_the_loss_and_resumes(dataset, shirt_dataset,
     assert [m["epoch"] for m in more] == [1, 2, 3, 4, 5] and more[:4] == first
     model = load_checkpoint(tmp_path / "model.pt")
     assert model.config.hidden == 16 and not torch.all(model.output_normalizer.std == 1)
+
+
+def tiny_model(records):
+    import numpy as np
+
+    model = GnnDynamics(CONFIGS["tiny"])
+    fit_normalizers(model, records, [mesh_graph(r.faces, r.rest) for r in records], TrainConfig(model="tiny"),
+                    np.random.default_rng(0))
+    return model
+
+
+def test_windows_are_consecutive_recorded_steps(dataset):
+    import numpy as np
+
+    record = load_records(dataset)[0]
+    history, targets, picked, picker = sample_windows(record, 2, 3, 10, np.random.default_rng(0))
+    assert history.shape == (10, 3, len(record.rest), 3) and targets.shape == (10, 3, len(record.rest), 3)
+    assert picker.shape == (10, 3, 3)
+    for h, t in zip(history, targets):  # the last history frame and the window: 4 consecutive recorded frames
+        frames = torch.cat([h[-1:], t])
+        assert any(torch.equal(torch.from_numpy(a.positions[s:s + 4]), frames)
+                   for a in record.actions for s in range(len(a.positions) - 3))
+
+
+def test_a_one_step_window_scores_as_the_noise_free_one_step_loss(dataset):
+    import numpy as np
+
+    records = load_records(dataset)
+    model = tiny_model(records)
+    graph = mesh_graph(records[0].faces, records[0].rest)
+    windows = sample_windows(records[0], model.history_length, 1, 8, np.random.default_rng(1))
+    batch = (windows[0], windows[1][:, 0], windows[2], windows[3][:, 0])
+    one_step = batch_loss(model, records[0], graph, batch, 0.0, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(rollout_loss(model, records[0], graph, windows), one_step, rtol=1e-3, atol=1e-5)
+
+
+def test_later_steps_of_a_window_start_from_the_models_own_predictions(dataset):
+    """Not teacher forcing: a wrong recorded first step changes the first step's score only, since the
+    second step starts from the model's prediction of the first."""
+    import numpy as np
+
+    records = load_records(dataset)
+    model = tiny_model(records)
+    graph = mesh_graph(records[0].faces, records[0].rest)
+    history, targets, picked, picker = sample_windows(records[0], model.history_length, 2, 4, np.random.default_rng(2))
+    shifted = targets.clone()
+    shifted[:, 0] += 0.01
+    with torch.no_grad():
+        two = [rollout_loss(model, records[0], graph, (history, t, picked, picker)) for t in (targets, shifted)]
+        one = [rollout_loss(model, records[0], graph, (history, t[:, :1], picked, picker[:, :1])) for t in (targets, shifted)]
+    assert one[1] > one[0]
+    torch.testing.assert_close(2 * (two[1] - two[0]), one[1] - one[0], rtol=1e-4, atol=1e-6)
+    windows = (history, targets, picked, picker)
+    assert rollout_loss(model, records[0], graph, windows).requires_grad  # back-propagated through the window
+
+
+def test_a_tiny_training_run_with_the_multi_step_loss(dataset, tmp_path):
+    config = TrainConfig(model="tiny", epochs=2, learning_rate=1e-3, batch_size=4, batches_per_epoch=6,
+                         rollout_steps=3, rollout_windows=2, max_grad_norm=1.0)
+    metrics = train(dataset, tmp_path, config, progress=False, xpbd=False)
+    assert len(metrics) == 2 and all(m["train_rollout_loss"] > 0 for m in metrics)
+    assert (tmp_path / "model.pt").exists()
+    with pytest.raises(ValueError, match="rollout_steps"):  # longer than a recorded action
+        train(dataset, tmp_path / "long", TrainConfig(**{**config.__dict__, "rollout_steps": 50}), progress=False,
+              xpbd=False)

@@ -9,7 +9,9 @@ history's velocities whose last step has a std of ``noise_std`` metres per model
 free nodes' positions, with the target position moved by the last position noise, so the model
 learns to undo the velocity error and not the position's. The acceleration target is the model's
 own ``acceleration_of`` (the inverse of the integrator it rolls out with) and the inputs its own
-``features``. A sub-batch holds samples of one trajectory (one mesh, so one disjoint graph); a
+``features``. With ``rollout_steps``, a multi-step loss is added (``rollout_loss``): windows of
+recorded motion rolled forward on the model's own predictions, every step's error scored (the
+gradient clipped to ``max_grad_norm``). A sub-batch holds samples of one trajectory (one mesh, so one disjoint graph); a
 batch is ``trajectories_per_batch`` such sub-batches (their losses averaged), each turned about the
 vertical by a random angle (``yaw_augmentation``); the network's forward runs in bfloat16 autocast
 unless ``autocast_bf16`` is off (CPU matrix products are 4-5x faster in bfloat16). Adam (paper: lr
@@ -74,6 +76,13 @@ class TrainConfig:
     # each sub-batch turned about the vertical by a random angle: cloth on a table behaves the same in
     # every direction, the world-frame features do not know it
     yaw_augmentation: bool = True
+    # the multi-step loss (``rollout_loss``) added to the one-step loss with ``rollout_weight``:
+    # ``rollout_windows`` windows of ``rollout_steps`` model steps per batch, spread over the batch's
+    # trajectories (0 steps: the one-step loss alone, the GNS recipe)
+    rollout_steps: int = 0
+    rollout_weight: float = 1.0
+    rollout_windows: int = 4
+    max_grad_norm: float = 0.0  # clip the gradient's norm to this (0: no clipping)
 
 
 @dataclass(frozen=True, eq=False)
@@ -140,24 +149,32 @@ def split_records(records: list[MeshRecord], validation_fraction: float) -> tupl
     return validation, training
 
 
-def sample_batch(record: MeshRecord, history: int, size: int, rng: np.random.Generator):
-    """(B, H + 1, M, 3) history, (B, M, 3) next positions, (B,) picked, (B, 3) picker (NaN: released)."""
+def sample_windows(record: MeshRecord, history: int, steps: int, size: int, rng: np.random.Generator):
+    """``size`` windows of ``steps`` model steps of ``record``'s recorded actions: (B, H + 1, M, 3)
+    history before the window (padded with the first, resting frame), (B, steps, M, 3) positions of
+    its steps, (B,) picked, (B, steps, 3) picker at each step (NaN: released)."""
     histories, targets, picked, picker = [], [], [], []
     for _ in range(size):
         action = record.actions[rng.integers(len(record.actions))]
-        steps = len(action.positions)
-        t = int(rng.integers(0, steps - 1))  # predict t + 1 from ..., t
-        index = np.clip(np.arange(t - history, t + 1), 0, None)
-        histories.append(action.positions[index])
-        targets.append(action.positions[t + 1])
+        t = int(rng.integers(0, len(action.positions) - steps))  # predict t + 1, ..., t + steps from ..., t
+        histories.append(action.positions[np.clip(np.arange(t - history, t + 1), 0, None)])
+        targets.append(action.positions[t + 1:t + 1 + steps])
         picked.append(action.picked)
-        picker.append(action.picker[t + 1])
+        picker.append(action.picker[t + 1:t + 1 + steps])
     return (torch.from_numpy(np.stack(histories)), torch.from_numpy(np.stack(targets)),
             torch.tensor(picked), torch.from_numpy(np.stack(picker)))
 
 
+def sample_batch(record: MeshRecord, history: int, size: int, rng: np.random.Generator):
+    """(B, H + 1, M, 3) history, (B, M, 3) next positions, (B,) picked, (B, 3) picker (NaN: released):
+    one-step ``sample_windows``."""
+    history, targets, picked, picker = sample_windows(record, history, 1, size, rng)
+    return history, targets[:, 0], picked, picker[:, 0]
+
+
 def rotate_about_vertical(batch, angle: float):
-    """A ``sample_batch`` batch turned by ``angle`` radians about the z axis (NaN picker stays NaN)."""
+    """A ``sample_batch`` or ``sample_windows`` batch turned by ``angle`` radians about the z axis
+    (NaN picker stays NaN)."""
     history, target, picked, picker = batch
     c, s = np.cos(angle), np.sin(angle)
     rotation = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=history.dtype)
@@ -195,6 +212,35 @@ def batch_loss(model: GnnDynamics, record: MeshRecord, graph, batch, noise_std: 
     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast_bf16):
         predicted = model(inputs).reshape(k, n, 3).float()
     return ((predicted - expected) ** 2)[free].mean()
+
+
+def rollout_loss(model: GnnDynamics, record: MeshRecord, graph, windows, autocast_bf16: bool = False) -> torch.Tensor:
+    """Multi-step loss of ``sample_windows`` windows: the model rolls each window forward on its own
+    predictions (the picker's recorded path given, as in a planning rollout) and every step's
+    position error over the free nodes is scored, back-propagated through the whole window. The
+    one-step loss never sees the model's own errors, and a small bias in it compounded into a
+    10-15 cm drift over a 16-step rollout (measured, ``docs/dynamics.md``). The error of step j is
+    divided by dt^2 sigma j (j + 1) / 2 (sigma: the output normaliser's std), the position error a
+    constant acceleration error of one normalised unit makes after j steps, so every step weighs
+    like the one-step loss's units and step 1 equals it."""
+    history, targets, picked, picker = windows
+    k, steps, n, _ = targets.shape
+    constants = model.prepare(graph, record.faces, record.rest, k, torch.device("cpu"), torch.float32)
+    total = history.new_zeros(())
+    for j in range(steps):
+        holding = torch.isfinite(picker[:, j, 0])
+        picker_now = torch.nan_to_num(picker[:, j])
+        seen = model.seen_history(history, picked, picker_now, holding)
+        inputs = model.features(seen, picked, constants, holding)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast_bf16):
+            normalized = model(inputs).reshape(k, n, 3).float()
+        new = model.integrate(history, model.output_normalizer.inverse(normalized))
+        free = free_nodes(k, n, picked, holding)
+        new = torch.where(free[..., None], new, picker_now[:, None, :])  # the picker carries its vertex
+        scale = model.dt ** 2 * model.output_normalizer.std * ((j + 1) * (j + 2) / 2)
+        total = total + (((new - targets[:, j]) / scale) ** 2)[free].mean()
+        history = torch.cat([history[:, 1:], new[:, None]], dim=1)
+    return total / steps
 
 
 def sample_inputs(model: GnnDynamics, record: MeshRecord, graph, history: torch.Tensor, target: torch.Tensor,
@@ -313,6 +359,10 @@ def train(data, out: str | Path, config: TrainConfig, progress: bool = True, xpb
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     validation, training = split_records(load_records(data), config.validation_fraction)
+    shortest = min(len(a.positions) for r in training for a in r.actions)
+    if config.rollout_steps >= shortest:
+        raise ValueError(f"rollout_steps: {config.rollout_steps} model steps do not fit in the recorded actions "
+                         f"of {as_directories(data)} ({shortest - 1} steps)")
     torch.manual_seed(config.seed)
     model = GnnDynamics(CONFIGS[config.model])
     optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
@@ -345,7 +395,7 @@ def train(data, out: str | Path, config: TrainConfig, progress: bool = True, xpb
     for epoch in range(len(metrics), config.epochs):
         rng = np.random.default_rng([config.seed, epoch])
         generator = torch.Generator().manual_seed(config.seed * 1000 + epoch)
-        losses = []
+        losses, rollout_losses = [], []
         bar = tqdm(range(batches_per_epoch), desc=f"epoch {epoch + 1}/{config.epochs}", disable=not progress or rank)
         parts = max(1, min(config.trajectories_per_batch, config.batch_size))
         for b in bar:
@@ -354,15 +404,26 @@ def train(data, out: str | Path, config: TrainConfig, progress: bool = True, xpb
                 r = int(rng.integers(len(training)))
                 size = config.batch_size // parts + (part < config.batch_size % parts)
                 batch = sample_batch(training[r], model.history_length, size, rng)
+                count = config.rollout_windows // parts + (part < config.rollout_windows % parts)
+                windows = (sample_windows(training[r], model.history_length, config.rollout_steps, count, rng)
+                           if config.rollout_steps and count else None)
                 if config.yaw_augmentation:
-                    batch = rotate_about_vertical(batch, float(rng.uniform(0, 2 * np.pi)))
-                sub_batches.append((r, batch))
+                    angle = float(rng.uniform(0, 2 * np.pi))
+                    batch = rotate_about_vertical(batch, angle)
+                    windows = rotate_about_vertical(windows, angle) if windows is not None else None
+                sub_batches.append((r, batch, windows))
             if b % world != rank:
                 continue
-            loss = sum(batch_loss(model, training[r], graphs[r], batch, config.noise_std, generator,
-                                  config.autocast_bf16) for r, batch in sub_batches) / len(sub_batches)
+            one_step = sum(batch_loss(model, training[r], graphs[r], batch, config.noise_std, generator,
+                                      config.autocast_bf16) for r, batch, _ in sub_batches) / len(sub_batches)
+            multi = [rollout_loss(model, training[r], graphs[r], windows, config.autocast_bf16)
+                     for r, _, windows in sub_batches if windows is not None]
+            multi_step = sum(multi) / len(multi) if multi else None
+            loss = one_step + config.rollout_weight * multi_step if multi else one_step
             optimizer.zero_grad()
             loss.backward()
+            if config.max_grad_norm > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), config.max_grad_norm)
             if distributed:
                 for parameter in model.parameters():
                     if parameter.grad is not None:
@@ -370,11 +431,15 @@ def train(data, out: str | Path, config: TrainConfig, progress: bool = True, xpb
                         parameter.grad /= world
             optimizer.step()
             losses.append(loss.item())
+            if multi:
+                rollout_losses.append(multi_step.item())
             bar.set_postfix(loss=f"{np.mean(losses):.4f}")
         by_category = validation_by_category(model, validation)
         val_error, still = overall(by_category), overall(by_category, "no_motion_m")
         scheduler.step(val_error)
-        metrics.append({"epoch": epoch + 1, "train_loss": float(np.mean(losses)), "val_error_m": val_error,
+        metrics.append({"epoch": epoch + 1, "train_loss": float(np.mean(losses)),
+                        "train_rollout_loss": float(np.mean(rollout_losses)) if rollout_losses else None,
+                        "val_error_m": val_error,
                         "no_motion_error_m": still,
                         "val_error_by_category_m": {c: v["error_m"] for c, v in by_category.items()},
                         "lr": optimizer.param_groups[0]["lr"], "time": time.time()})
@@ -418,13 +483,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--float32", action="store_true", help="no bfloat16 autocast of the network's forward")
     parser.add_argument("--trajectories-per-batch", type=int, default=defaults.trajectories_per_batch)
     parser.add_argument("--no-yaw-augmentation", action="store_true")
+    parser.add_argument("--rollout-steps", type=int, default=defaults.rollout_steps,
+                        help="model steps of the multi-step loss's windows (0: the one-step loss alone)")
+    parser.add_argument("--rollout-weight", type=float, default=defaults.rollout_weight)
+    parser.add_argument("--rollout-windows", type=int, default=defaults.rollout_windows,
+                        help="multi-step windows per batch")
+    parser.add_argument("--max-grad-norm", type=float, default=defaults.max_grad_norm,
+                        help="clip the gradient norm (0: off)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     config = TrainConfig(model=args.model, epochs=args.epochs, batch_size=args.batch_size,
                          learning_rate=args.learning_rate, noise_std=args.noise_std, seed=args.seed,
                          batches_per_epoch=args.batches_per_epoch, autocast_bf16=not args.float32,
                          trajectories_per_batch=args.trajectories_per_batch,
-                         yaw_augmentation=not args.no_yaw_augmentation)
+                         yaw_augmentation=not args.no_yaw_augmentation, rollout_steps=args.rollout_steps,
+                         rollout_weight=args.rollout_weight, rollout_windows=args.rollout_windows,
+                         max_grad_norm=args.max_grad_norm)
     train(args.data, args.out, config)
     return 0
 
