@@ -68,7 +68,7 @@ $(STAMPS)/packages: $(PKG_METADATA) $(STAMPS)/interfaces tools/install_share.py
 
 # The sim-in-the-loop demo: sim_node + dynamics_node (XPBD) + planner_node flatten a crumpled Shirt.
 demo: setup
-	$(VENV)/bin/medor-graph --category Shirt --seed 2 --actions 3 --out runs/demo
+	$(VENV)/bin/medor-graph --category Shirt --seed 5 --actions 3 --out runs/demo
 
 # The simulator alone, driven with random goals over its topics.
 sim-demo: setup

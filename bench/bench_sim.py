@@ -6,12 +6,14 @@ layer crossing (quality.CrossingDetector at every 0.01 s control step), stretch 
 length / rest length after the settle), and determinism (the first actions replayed in a fresh
 world give bit-identical positions). Then collection throughput (trajectories per hour per worker).
 
-Usage: ``.venv/bin/python bench/bench_sim.py [--trials 50] [--backends mujoco pybullet] [--json out.json]``
+Usage: ``.venv/bin/python bench/bench_sim.py [--trials 50] [--backends mujoco pybullet] [--json out.json]
+[--mujoco bending_stiffness=1.0]`` (``--mujoco NAME=VALUE`` overrides ``MujocoParams`` fields)
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import tempfile
 import time
@@ -25,10 +27,19 @@ from medor_sim_bridge.collect import CollectConfig, collect
 from medor_sim_bridge.episodes import EpisodeParams, random_initial_state
 from medor_sim_bridge.garments import DEFAULT_RESOLUTION_M, make_garment
 from medor_sim_bridge.quality import CrossingDetector
-from medor_sim_bridge.world import BACKENDS, PrimitiveParams, SimulationDivergedError, WorldConfig, make_world
+from medor_sim_bridge.world import (BACKENDS, MujocoParams, PrimitiveParams, SimulationDivergedError, WorldConfig,
+                                    make_world, mujoco_overrides)
 
 PRIMITIVE = PrimitiveParams()
 DROP = EpisodeParams(flat_probability=0.0, num_random_actions=0)
+MUJOCO = MujocoParams()  # replaced by --mujoco overrides
+
+
+def parse_overrides(items: list[str]) -> dict:
+    try:
+        return mujoco_overrides(items)
+    except ValueError as error:
+        raise SystemExit(f"--mujoco {error}") from None
 
 
 def random_actions(rng: np.random.Generator, count: int) -> list[tuple[float, np.ndarray]]:
@@ -42,7 +53,7 @@ def random_actions(rng: np.random.Generator, count: int) -> list[tuple[float, np
 
 def start_state(backend: str, category: str, resolution: float):
     garment = make_garment(category, 0, resolution)
-    world = make_world(WorldConfig(backend=backend))
+    world = make_world(WorldConfig(backend=backend, mujoco=MUJOCO))
     positions = random_initial_state(world, garment, PinholeCamera.top_down(), np.random.default_rng(0), DROP,
                                      PRIMITIVE)
     return garment, world, positions
@@ -122,7 +133,10 @@ def main() -> None:
     parser.add_argument("--resolution", type=float, default=DEFAULT_RESOLUTION_M)
     parser.add_argument("--collection-trajectories", type=int, default=3, help="0 skips the throughput run")
     parser.add_argument("--json", help="also write the results here")
+    parser.add_argument("--mujoco", nargs="*", default=[], metavar="NAME=VALUE", help="MujocoParams overrides")
     args = parser.parse_args()
+    global MUJOCO
+    MUJOCO = dataclasses.replace(MujocoParams(), **parse_overrides(args.mujoco))
     rows = [run_case(b, c, args.trials, args.resolution) for c in args.categories for b in args.backends]
     header = ("backend", "category", "V", "s/PnP", "max s", "steps/s", "diverged", "PnP crossing", "stretch max",
               "stretch med", "deterministic")

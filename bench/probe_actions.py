@@ -36,25 +36,22 @@ from medor_planner.sampler import PICK_STRATEGIES, SamplerConfig, sample_actions
 from medor_sim_bridge.episodes import TestStateSpec, generate_test_state, load_test_states, save_test_states
 from medor_sim_bridge.sim_session import SimConfig, SimSession
 from medor_sim_bridge.simulated_rollouts import SimulatedRollouts, executor_mirror
-from medor_sim_bridge.world import MujocoParams, WorldConfig, make_world
+from medor_sim_bridge.world import MujocoParams, WorldConfig, make_world, mujoco_overrides
 
 
 def parse_overrides(items: list[str]) -> dict:
-    fields = {f.name: f for f in dataclasses.fields(MujocoParams)}
-    overrides = {}
-    for item in items:
-        name, _, value = item.partition("=")
-        if name not in fields:
-            raise SystemExit(f"--mujoco {item!r}: {name!r} is not a MujocoParams field ({', '.join(fields)})")
-        default = getattr(MujocoParams(), name)
-        overrides[name] = tuple(float(v) for v in value.split(",")) if isinstance(default, tuple) else type(default)(value)
-    return overrides
+    try:
+        return mujoco_overrides(items)
+    except ValueError as error:
+        raise SystemExit(f"--mujoco {error}") from None
 
 
 def probe_state(session: SimSession, rollouts: SimulatedRollouts, index: int, coverage_max: float,
                 sampler: SamplerConfig, rng: np.random.Generator) -> np.ndarray:
     """(K,) NI of K sampled actions from test state ``index``."""
-    session.reset(EpisodeRequest(initial_state_mode="test_set", test_state_index=index))
+    reset = session.reset(EpisodeRequest(initial_state_mode="test_set", test_state_index=index))
+    if not reset.success:
+        raise SystemExit(f"probe_actions: state {index}: {reset.message}")
     observation = session.observe()
     candidates = sample_actions(observation.cloth, session.camera, rng, sampler)
     full = observation.full
@@ -98,7 +95,9 @@ def main() -> None:
             states[index] = generate_test_state(world, camera, spec, garment_seed % 100_000)
         world.close()
         save_test_states(state_file, states)
-    session = SimSession(SimConfig(category=states[0].category, test_state_file=state_file))
+    # the session only poses and observes the start states (under the physics they were made with)
+    session = SimSession(SimConfig(category=states[0].category, test_state_file=state_file,
+                                   bending_stiffness=states[args.indices[0]].bending_stiffness))
     rollouts = SimulatedRollouts(world_config, session.config.primitive)
     results = {}
     start = time.perf_counter()
@@ -116,6 +115,8 @@ def main() -> None:
     print(f"{states[0].category}, states {args.indices}, {args.candidates} candidates each, mujoco {overrides or 'defaults'}"
           f"{' (states regenerated)' if args.regenerate else ''}, "
           f"distance {args.distance}; {time.perf_counter() - start:.0f} s")
+    print("start states: " + ", ".join(f"{i}: C_0/C_max {states[i].coverage_0 / states[i].coverage_max:.3f} "
+                                       f"(C_max {states[i].coverage_max * 1e4:.0f} cm^2)" for i in args.indices))
     print("| pick | mean NI | improves | best NI | best-5 mean |")
     print("|---|---|---|---|---|")
     for strategy in args.pick_strategies:

@@ -82,6 +82,25 @@ def test_resuming_with_other_settings_is_refused(tmp_path):
         collect(tmp_path, changed, progress=False)
 
 
+def test_a_manifest_records_the_physics_and_the_settling_and_older_ones_are_not_mixed_with_new_data(tmp_path):
+    import json
+
+    collect(tmp_path, CollectConfig(trajectories=1, **TINY), progress=False)
+    manifest_path = tmp_path / "manifest.json"
+    manifest = json.loads(manifest_path.read_text())
+    assert manifest["config"]["bending_stiffness"] == 1.0 and manifest["config"]["rest_speed"] == 0.002
+    with pytest.raises(SystemExit, match="field 'bending_stiffness' is 1.0 there but 0.0 now"):
+        collect(tmp_path, CollectConfig(trajectories=1, **{**TINY, "bending_stiffness": 0.0}), progress=False)
+    # a manifest written before the fields existed: no bending springs and starts not at rest
+    for key in ("bending_stiffness", "rest_speed"):
+        del manifest["config"][key]
+    manifest_path.write_text(json.dumps(manifest))
+    with pytest.raises(SystemExit, match="field 'bending_stiffness' is 0.0 there but 1.0 now"):
+        collect(tmp_path, CollectConfig(trajectories=2, **TINY), progress=False)
+    with pytest.raises(SystemExit, match="field 'rest_speed' is None there but 0.002 now"):
+        collect(tmp_path, CollectConfig(trajectories=2, **{**TINY, "bending_stiffness": 0.0}), progress=False)
+
+
 def test_preview_writes_a_png_strip(tmp_path):
     from medor_sim_bridge.collect import main
 

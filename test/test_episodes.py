@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -82,6 +84,35 @@ def test_test_states_are_reproducible_and_round_trip_through_a_file(tmp_path):
     assert loaded.garment().num_vertices == state.positions.shape[0]
 
 
+def test_a_test_state_records_its_bending_springs_and_a_simulator_with_others_refuses_it(tmp_path):
+    from medor_core.types import EpisodeRequest
+    from medor_sim_bridge.sim_session import SimConfig, SimSession
+
+    spec = TestStateSpec("Sheet", "canonicalization", count=1, seed=5, resolution=0.03, params=QUICK)
+    world = make_world(WorldConfig.with_bending("mujoco", 1.5))
+    states = generate_test_states(world, CAMERA, spec, FAST)
+    world.close()
+    assert states[0].bending_stiffness == 1.5
+    path = tmp_path / "bent.npz"
+    save_test_states(path, states)
+    assert load_test_states(path)[0].bending_stiffness == 1.5
+    request = EpisodeRequest(category="Sheet", task="canonicalization", initial_state_mode="test_set")
+    config = SimConfig(category="Sheet", resolution=0.03, image_width=48, image_height=48, test_state_file=str(path))
+    plain = SimSession(config)
+    refused = plain.reset(request)
+    plain.close()
+    assert not refused.success and "bending_stiffness 1.5" in refused.message and str(path) in refused.message
+    same = SimSession(dataclasses.replace(config, bending_stiffness=1.5))
+    assert same.reset(request).success
+    np.testing.assert_allclose(same.world.positions(), states[0].positions, atol=1e-6)
+    same.close()
+    from medor_bringup.eval import EvalSettings
+    from medor_sim_bridge.world import DEFAULT_BENDING_STIFFNESS, MujocoParams
+
+    assert SimConfig().bending_stiffness == EvalSettings.bending_stiffness == DEFAULT_BENDING_STIFFNESS
+    assert MujocoParams().bending_stiffness == DEFAULT_BENDING_STIFFNESS == 1.0
+
+
 def test_flattening_states_that_are_too_flat_are_refused():
     spec = TestStateSpec("Skirt", "flattening", count=1, resolution=0.03,
                          params=EpisodeParams(**{**QUICK.__dict__, "max_coverage_ratio": 0.01, "max_attempts": 1}))
@@ -98,3 +129,14 @@ def test_test_state_cli_saves_a_loadable_set(tmp_path, capsys):
     states = load_test_states(out)
     assert len(states) == 1 and states[0].category == "Shirt" and states[0].goals.shape[0] == 1
     assert "1 Shirt canonicalization states" in capsys.readouterr().out
+
+
+def test_an_initial_state_is_at_rest():
+    """Loaded again (velocities zero) and left alone for a second, it stays where it was."""
+    garment = make_garment("Shirt", 7, 0.03)
+    world = make_world(WorldConfig())
+    positions = random_initial_state(world, garment, CAMERA, np.random.default_rng(5), QUICK, FAST)
+    world.load(garment, positions)
+    world.settle(1.0)
+    assert np.linalg.norm(world.positions() - positions, axis=1).mean() < 1e-3
+    world.close()

@@ -94,6 +94,35 @@ def test_a_killed_evaluation_resumes_without_losing_or_repeating_an_episode(smok
     assert sorted(keys) == [("oracle", 0), ("random", 0)]
 
 
+def test_test_states_made_under_other_physics_are_refused_naming_the_file(smoke, tmp_path):
+    out = tmp_path / "bent"
+    shutil.copytree(smoke[0] / "test_states", out / "test_states")
+    run = subprocess.run(eval_command(out, "--smoke", "--bending-stiffness", "0"), capture_output=True, text=True,
+                         timeout=300)
+    assert run.returncode == 2, run.stdout + run.stderr
+    assert "shirt-flattening.npz: test states made with bending_stiffness [1.0], this run has 0.0" in run.stderr
+    assert not results(out)
+
+
+def test_an_interrupted_evaluation_says_how_to_resume_and_leaves_no_node(smoke, tmp_path):
+    out = tmp_path / "interrupted"
+    shutil.copytree(smoke[0] / "test_states", out / "test_states")
+    run = subprocess.Popen(eval_command(out, "--smoke"), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and run.poll() is None and not any(
+            "medor_sim_bridge.sim_node" in _cmdline(pid) and str(out) in _cmdline(pid)
+            for pid in os.listdir("/proc") if pid.isdigit()):
+        time.sleep(0.2)
+    time.sleep(2.0)  # into the episode
+    run.send_signal(signal.SIGINT)
+    stdout, stderr = run.communicate(timeout=120)
+    assert run.returncode == 130, stdout + stderr
+    assert "interrupted; the finished episodes are in" in stderr and "Traceback" not in stderr, stderr
+    time.sleep(3.0)
+    left = [pid for pid in os.listdir("/proc") if pid.isdigit() and str(out) in _cmdline(pid)]
+    assert not left, f"nodes of the interrupted run are still running: {left}"
+
+
 def test_the_speed_report_averages_episodes_and_decision_stages():
     from medor_bringup.evaluation import timing_markdown
 

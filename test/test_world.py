@@ -6,14 +6,18 @@ import numpy as np
 import pytest
 
 from medor_core.canonical import lying_pose
+from medor_core.metrics import projected_area
 from medor_sim_bridge.episodes import folded_in_half
 from medor_sim_bridge.garments import make_garment
 from medor_sim_bridge.world import (
     BACKENDS,
+    MujocoClothWorld,
+    MujocoParams,
     NothingToGrabError,
     PrimitiveParams,
     SimulationDivergedError,
     WorldConfig,
+    bending_springs,
     make_world,
 )
 
@@ -55,7 +59,7 @@ def test_pick_and_place_moves_the_picked_point_to_the_place_point(settled):
 def test_the_picker_takes_the_top_layer_of_a_fold_not_the_layer_under_it():
     sheet = make_garment("Sheet", 0, 0.025)
     flat = lying_pose(sheet.rest_positions, height=0.004)
-    world = make_world(WorldConfig())
+    world = make_world(WorldConfig.with_bending("mujoco", 0.0))  # limp: the fold stays tight, its layers within reach
     try:
         world.load(sheet, flat)
         folded = folded_in_half(world, flat, settle_s=0.1)
@@ -117,3 +121,52 @@ def test_mujoco_runs_are_deterministic():
         runs.append(world.positions())
         world.close()
     np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_bending_springs_join_the_vertices_across_each_inner_edge_at_their_flat_distance():
+    sheet = make_garment("Sheet", 0, 0.025)
+    pairs, rest = bending_springs(sheet)
+    assert len(pairs) == np.count_nonzero(np.bincount(np.unique(  # one per edge of two triangles
+        np.sort(np.concatenate([sheet.faces[:, [0, 1]], sheet.faces[:, [1, 2]], sheet.faces[:, [2, 0]]]), axis=1),
+        axis=0, return_inverse=True)[1].ravel()) == 2)
+    flat = np.linalg.norm(sheet.rest_positions[pairs[:, 0]] - sheet.rest_positions[pairs[:, 1]], axis=1)
+    np.testing.assert_allclose(rest, flat, rtol=1e-5)  # the sheet's rest pose is flat
+    shirt = make_garment("Shirt", 0)
+    pairs, rest = bending_springs(shirt)
+    assert (shirt.layer[pairs[:, 0]] * shirt.layer[pairs[:, 1]] >= 0).all(), "a spring across a seam"
+    assert (rest > 0).all() and np.isfinite(rest).all()
+
+
+def _folded_sheet_area(params: MujocoParams) -> tuple[float, np.ndarray, bool]:
+    """Projected area / flat area of a sheet folded in half after 1 s, its positions, and whether
+    ``qfrc_applied`` stayed zero."""
+    sheet = make_garment("Sheet", 0, 0.025)
+    flat = lying_pose(sheet.rest_positions, height=0.004)
+    world = MujocoClothWorld(params)
+    try:
+        world.load(sheet, flat)
+        folded_in_half(world, flat, settle_s=0.01)
+        world.settle(1.0)
+        assert world.edge_stretch().max() < 1.1
+        return (projected_area(world.positions(), sheet.faces) / projected_area(flat, sheet.faces), world.positions(),
+                not world._data.qfrc_applied.any())
+    finally:
+        world.close()
+
+
+def test_bending_springs_open_a_fold_and_stiffness_zero_changes_nothing():
+    limp, limp_positions, untouched = _folded_sheet_area(MujocoParams(bending_stiffness=0.0))
+    assert untouched, "stiffness 0: no applied forces"
+    _, zero_positions, _ = _folded_sheet_area(MujocoParams(bending_stiffness=0.0, bending_damping=0.01))
+    np.testing.assert_array_equal(zero_positions, limp_positions)
+    stiff, _, _ = _folded_sheet_area(MujocoParams(bending_stiffness=3.0))
+    assert stiff > limp + 0.03, (limp, stiff)
+
+
+def test_mujoco_overrides_parse_fields_and_name_an_unknown_one():
+    from medor_sim_bridge.world import mujoco_overrides
+
+    assert mujoco_overrides(["bending_stiffness=1", "edge_solref=0.004,1", "iterations=50"]) == {
+        "bending_stiffness": 1.0, "edge_solref": (0.004, 1.0), "iterations": 50}
+    with pytest.raises(ValueError, match="'stiffnes' is not a MujocoParams field"):
+        mujoco_overrides(["stiffnes=1"])

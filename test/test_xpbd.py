@@ -59,3 +59,13 @@ def test_colours_are_matchings_covering_every_pair(sheet):
     for colour in colours:
         nodes = pairs[colour].ravel()
         assert len(nodes) == len(set(nodes.tolist())), "two pairs of one colour share a node"
+
+
+def test_hinges_are_the_edges_of_two_triangles_with_both_opposite_vertices():
+    from medor_core.topology import hinges
+
+    faces = np.array([[0, 1, 2], [2, 1, 3], [2, 3, 4]])  # a strip: edges (1, 2) and (2, 3) are inner
+    found = hinges(faces)
+    np.testing.assert_array_equal(found[:, :2], [[1, 2], [2, 3]])
+    np.testing.assert_array_equal(np.sort(found[:, 2:], axis=1), [[0, 3], [1, 4]])
+    np.testing.assert_array_equal(bending_pairs(faces), [[0, 3], [1, 4]])

@@ -76,6 +76,8 @@ class EvalSettings:
     resolution: float = 0.018
     move_steps: int = 50
     settle_steps: int = 30
+    bending_stiffness: float = 1.0  # sim_node's MuJoCo bending springs, N/m (world.DEFAULT_BENDING_STIFFNESS;
+    # the test states are made with it)
     early_stop: bool = False
     timeout_s: float = 900.0
     perception_params: dict = field(default_factory=dict)
@@ -87,8 +89,10 @@ def test_state_file(out: Path, category: str, task: str) -> Path:
     return out / "test_states" / f"{category.lower()}-{task}.npz"
 
 
-def make_test_states(out: Path, categories, tasks, count: int, seed: int, resolution: float) -> None:
-    """Generate the missing test-state files (atomic; the same seed gives the same states)."""
+def make_test_states(out: Path, categories, tasks, count: int, seed: int, resolution: float,
+                     bending_stiffness: float = EvalSettings.bending_stiffness) -> None:
+    """Generate the missing test-state files (atomic; the same seed gives the same states). A file made
+    under another ``bending_stiffness`` is refused: its states would not be at rest in this simulator."""
     from tqdm import tqdm
 
     from medor_core.camera import PinholeCamera
@@ -99,10 +103,16 @@ def make_test_states(out: Path, categories, tasks, count: int, seed: int, resolu
     for category in categories:
         for task in tasks:
             path = test_state_file(out, category, task)
-            if path.exists() and len(load_test_states(path)) >= count:
-                continue
+            if path.exists():
+                saved = load_test_states(path)
+                made_with = {state.bending_stiffness for state in saved}
+                if made_with != {bending_stiffness}:
+                    raise ValueError(f"{path}: test states made with bending_stiffness {sorted(made_with)}, this run "
+                                     f"has {bending_stiffness}: use another --out")
+                if len(saved) >= count:
+                    continue
             path.parent.mkdir(parents=True, exist_ok=True)
-            world = world or make_world(WorldConfig())
+            world = world or make_world(WorldConfig.with_bending("mujoco", bending_stiffness))
             spec = TestStateSpec(category, task, count, seed, resolution)
             states = [generate_test_state(world, PinholeCamera.top_down(), spec, i)
                       for i in tqdm(range(count), desc=f"test states {category} {task}", unit="state")]
@@ -193,6 +203,7 @@ class Graph:
         self.log_dir = log_dir
         sim = {"category": category, "task": task, "initial_state_mode": "test_set", "resolution": settings.resolution,
                "test_state_file": test_state_file(out, category, task), "move_steps": settings.move_steps,
+               "bending_stiffness": settings.bending_stiffness,
                "settle_steps": settings.settle_steps}
         self.nodes = [start_node("sim_node", sim, log_dir)]
         if method != "ceiling":
@@ -355,10 +366,11 @@ def run_worker(out: Path, episodes: list[Episode], settings: EvalSettings, progr
 
 # --- the command ---------------------------------------------------------------------------------
 
-def write_outputs(out: Path, actions: int, missing: dict) -> str:
+def write_outputs(out: Path, actions: int, missing: dict, bending_stiffness: float) -> str:
     rows = ResultsStore(out / "results.jsonl").read()
+    physics = f" Simulator: MuJoCo bending springs of {bending_stiffness:g} N/m."
     table = table_markdown(rows, actions, missing, header="# medor-eval: normalized improvement (NI), mean ± std "
-                                                          "over the test states; [the paper's Table 1]")
+                                                          "over the test states; [the paper's Table 1]" + physics)
     table += "\n## Seconds (mean per episode and per decision)\n\n" + timing_markdown(rows)
     tmp = out / ".table.md.tmp"
     tmp.write_text(table)
@@ -391,6 +403,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--resolution", type=float, default=0.018, help="sim-mesh edge length, m")
     parser.add_argument("--move-steps", type=int, default=50, help="primitive steps from pick to place")
     parser.add_argument("--settle-steps", type=int, default=30, help="primitive steps of settling")
+    parser.add_argument("--bending-stiffness", type=float, default=EvalSettings.bending_stiffness,
+                        help="sim_node's MuJoCo bending springs, N/m (0 = none, the physics before 2026-12-17); test "
+                             "states are made with it, so another value needs another --out")
     parser.add_argument("--smoke", action="store_true",
                         help="one Shirt flattening state, one action, Random and Oracle, small settings (CI)")
     parser.add_argument("--worker-spec", type=Path, help=argparse.SUPPRESS)  # a worker process's episodes
@@ -403,17 +418,28 @@ def main(argv: list[str] | None = None) -> int:
                             model=args.model, checkpoint=args.checkpoint, resolution=args.resolution,
                             early_stop=args.early_stop,
                             move_steps=args.move_steps, settle_steps=args.settle_steps,
+                            bending_stiffness=args.bending_stiffness,
                             dynamics_params=parse_node_params(args.dynamics_param, parser, "--dynamics-param"),
                             perception_params=parse_node_params(args.perception_param, parser, "--perception-param"),
                             planner_params=parse_node_params(args.planner_param, parser, "--planner-param"))
     if args.worker_spec is not None:
         spec = json.loads(args.worker_spec.read_text())
-        run_worker(args.out, [Episode(**e) for e in spec["episodes"]], replace(settings, **spec["settings"]),
-                   progress=False)
+        from rclpy.executors import ExternalShutdownException
+
+        try:
+            run_worker(args.out, [Episode(**e) for e in spec["episodes"]], replace(settings, **spec["settings"]),
+                       progress=False)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            return 130  # the parent says so
         return 0
     args.out.mkdir(parents=True, exist_ok=True)
     begin = time.monotonic()
-    make_test_states(args.out, args.categories, args.tasks, args.states, args.test_seed, args.resolution)
+    try:
+        make_test_states(args.out, args.categories, args.tasks, args.states, args.test_seed, args.resolution,
+                         args.bending_stiffness)
+    except ValueError as error:
+        print(f"medor-eval: error: {error}", file=sys.stderr)
+        return 2
     missing = missing_methods(args.methods, args.categories, args.tasks)
     for (category, task, method), why in sorted(missing.items()):
         print(f"medor-eval: {METHOD_LABELS[method]} on {category} {task}: missing ({why})", flush=True)
@@ -422,13 +448,20 @@ def main(argv: list[str] | None = None) -> int:
             if e.key not in done and (e.category, e.task, e.method) not in missing]
     print(f"medor-eval: {len(todo)} episodes to run ({len(done)} done before) with {args.workers} worker(s)",
           flush=True)
-    if args.workers <= 1:
-        os.environ["ROS_DOMAIN_ID"] = str(claim_domain(preferred_domain()))  # the nodes inherit it
-        print(f"medor-eval: ROS domain {os.environ['ROS_DOMAIN_ID']}", flush=True)
-        run_worker(args.out, todo, settings)
-    else:
-        run_in_workers(args, todo, settings)
-    table = write_outputs(args.out, args.actions, missing)
+    from rclpy.executors import ExternalShutdownException
+
+    try:
+        if args.workers <= 1:
+            os.environ["ROS_DOMAIN_ID"] = str(claim_domain(preferred_domain()))  # the nodes inherit it
+            print(f"medor-eval: ROS domain {os.environ['ROS_DOMAIN_ID']}", flush=True)
+            run_worker(args.out, todo, settings)
+        else:
+            run_in_workers(args, todo, settings)
+    except (KeyboardInterrupt, ExternalShutdownException):  # SIGINT, SIGTERM: the nodes were stopped on the way out
+        print(f"medor-eval: interrupted; the finished episodes are in {args.out / 'results.jsonl'}, the same command "
+              "resumes", file=sys.stderr, flush=True)
+        return 130
+    table = write_outputs(args.out, args.actions, missing, args.bending_stiffness)
     print(table)
     print(f"medor-eval: {time.monotonic() - begin:.0f} s; results in {args.out}", flush=True)
     return 0
@@ -457,6 +490,7 @@ def run_in_workers(args, todo: list[Episode], settings: EvalSettings) -> None:
                                                  "resolution": settings.resolution, "early_stop": settings.early_stop,
                                                  "move_steps": settings.move_steps,
                                                  "settle_steps": settings.settle_steps,
+                                                 "bending_stiffness": settings.bending_stiffness,
                                                  "perception_params": settings.perception_params,
                                                  "dynamics_params": settings.dynamics_params,
                                                  "planner_params": settings.planner_params}}))

@@ -45,15 +45,17 @@ RECORDED_TOPICS = {
 }
 
 
-def flat_coverage(category: str, seed: int, resolution: float) -> float:
-    """C_max: the covered area seen by the camera of the garment's flattened pose (episodes)."""
+def flat_coverage(category: str, seed: int, resolution: float, bending_stiffness: float | None = None) -> float:
+    """C_max: the covered area seen by the camera of the garment's flattened pose (episodes), under
+    sim_node's physics (``bending_stiffness``; None: the default)."""
     from medor_core.metrics import projected_area
     from medor_sim_bridge.episodes import EpisodeParams, flattened_pose
     from medor_sim_bridge.garments import make_garment
-    from medor_sim_bridge.world import WorldConfig, make_world
+    from medor_sim_bridge.world import DEFAULT_BENDING_STIFFNESS, WorldConfig, make_world
 
     garment = make_garment(category, seed, resolution)
-    world = make_world(WorldConfig())
+    stiffness = DEFAULT_BENDING_STIFFNESS if bending_stiffness is None else bending_stiffness
+    world = make_world(WorldConfig.with_bending("mujoco", stiffness))
     world.load(garment)
     flat = flattened_pose(world, garment, EpisodeParams())
     world.close()
@@ -63,7 +65,7 @@ def flat_coverage(category: str, seed: int, resolution: float) -> float:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--category", default="Shirt")
-    parser.add_argument("--seed", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=5)  # a crumpled start under the default physics (C_0 / C_max 0.54)
     parser.add_argument("--actions", type=int, default=3)
     parser.add_argument("--initial-state-mode", default="random", choices=("random", "drop", "flat", "folded"))
     parser.add_argument("--candidates", type=int, default=500)
@@ -121,7 +123,11 @@ def main(argv: list[str] | None = None) -> int:
           + ("" if perception or args.oracle else f": no perception model of {args.category} is installed"),
           flush=True)
     print(f"medor-graph: C_max of {args.category} seed {args.seed} ...", flush=True)
-    coverage_max = flat_coverage(args.category, args.seed, args.resolution)
+    try:
+        bending = float(sim_params["bending_stiffness"]) if "bending_stiffness" in sim_params else None
+    except ValueError:
+        parser.error(f"--sim-param bending_stiffness:={sim_params['bending_stiffness']!r}: not a number")
+    coverage_max = flat_coverage(args.category, args.seed, args.resolution, bending)
     nodes: list[NodeProcess] = []
     bag = args.out / "bag"
     rclpy.init(args=sys.argv[:1])  # NAME:=VALUE arguments are for the nodes, not ROS remaps here
@@ -199,7 +205,8 @@ def main(argv: list[str] | None = None) -> int:
         coverages, states, timings = [], [], []
         frames, titles, actions = [frame], [f"start: C {coverage_0:.4f} m², C_max {coverage_max:.4f}"], []
         seen = []  # the reconstruction of each frame the planner planned on
-        print(f"medor-graph: start: coverage {coverage_0:.4f} m^2, C_max {coverage_max:.4f} m^2", flush=True)
+        print(f"medor-graph: start: coverage {coverage_0:.4f} m^2, C_max {coverage_max:.4f} m^2"
+              + ("" if coverage_max > coverage_0 else " (the start covers C_max already: NI is undefined)"), flush=True)
         for k in range(args.actions):
             wait_for(lambda: len(finished()) > k, f"the end of action {k + 1}")
             decision = finished()[k]
@@ -209,7 +216,9 @@ def main(argv: list[str] | None = None) -> int:
             states.append(decision.state.name.lower())
             timings.append({"sampling_s": decision.sampling_s, "rollouts_s": decision.rollouts_s,
                             "scoring_s": decision.scoring_s, "execution_s": decision.execution_s})
-            ni = normalized_improvement_flattening(value, coverage_0, coverage_max)
+            # a start covering C_max already (a random drop that stayed open) has no NI
+            ni = normalized_improvement_flattening(value, coverage_0, coverage_max) if coverage_max > coverage_0 \
+                else float("nan")
             actions.append(decision.action)
             frames.append(frame)
             titles.append(f"after {k + 1}: C {value:.4f}, NI {ni:+.2f}")

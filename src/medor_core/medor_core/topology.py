@@ -1,4 +1,5 @@
-"""Mesh topology shared by the simulator, the dynamics graph and the metrics: edges of a face list."""
+"""Mesh topology shared by the simulator, the dynamics graph and the metrics: edges and hinges of a
+face list."""
 
 from __future__ import annotations
 
@@ -10,6 +11,21 @@ def unique_edges(faces: np.ndarray) -> np.ndarray:
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     return np.unique(np.sort(edges, axis=1), axis=0)
+
+
+def hinges(faces: np.ndarray) -> np.ndarray:
+    """(H, 4) int64 [a, b, c, d] for every edge (a, b), a < b, shared by exactly two triangles
+    (a, b, c) and (a, b, d), in the order of ``unique_edges`` (which of the two opposite vertices is
+    c is fixed by ``faces`` but not otherwise meaningful)."""
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    opposite = np.concatenate([faces[:, 2], faces[:, 0], faces[:, 1]])
+    _, inverse, counts = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
+    order = np.argsort(inverse.ravel(), kind="stable")
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    shared = np.flatnonzero(counts == 2)
+    first, second = order[starts[shared]], order[starts[shared] + 1]
+    return np.column_stack([edges[first], opposite[first], opposite[second]])
 
 
 def edge_lengths(positions: np.ndarray, edges: np.ndarray) -> np.ndarray:

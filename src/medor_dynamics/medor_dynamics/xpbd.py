@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from medor_core.topology import hinges
 from medor_dynamics.graph import MeshGraph, collision_edges
 
 GRAVITY = 9.81
@@ -57,12 +58,9 @@ class XpbdParams:
 
 def bending_pairs(faces: np.ndarray) -> np.ndarray:
     """(B, 2) vertices opposite each interior edge (the two triangles sharing it)."""
-    opposite: dict[tuple[int, int], list[int]] = {}
-    for a, b, c in np.asarray(faces).tolist():
-        for u, v, w in ((a, b, c), (b, c, a), (c, a, b)):
-            opposite.setdefault((min(u, v), max(u, v)), []).append(w)
-    pairs = {(min(w[0], w[1]), max(w[0], w[1])) for w in opposite.values() if len(w) == 2 and w[0] != w[1]}
-    return np.array(sorted(pairs), dtype=np.int64).reshape(-1, 2)
+    opposite = hinges(faces)[:, 2:]
+    opposite = np.sort(opposite[opposite[:, 0] != opposite[:, 1]], axis=1)
+    return np.unique(opposite, axis=0).reshape(-1, 2)
 
 
 def colour_matchings(pairs: np.ndarray) -> list[np.ndarray]:

@@ -48,6 +48,7 @@ from medor_sim_bridge.garments import DEFAULT_RESOLUTION_M, downsample, make_gar
 from medor_sim_bridge.world import (
     PrimitiveParams,
     SimulationDivergedError,
+    DEFAULT_BENDING_STIFFNESS,
     WorldConfig,
     make_world,
 )
@@ -71,6 +72,8 @@ class CollectConfig:
     settle_steps: int = 30
     num_random_actions: int = 2  # crumpling actions of the initial state
     max_attempts: int = 5  # a diverged trajectory is redone with the next attempt seed
+    bending_stiffness: float = DEFAULT_BENDING_STIFFNESS  # MuJoCo bending springs, N/m (0: none)
+    rest_speed: float = EpisodeParams.rest_speed  # initial states settled until no vertex is faster, m/s
 
     def __post_init__(self) -> None:
         if not isinstance(self.trajectories, int):
@@ -109,7 +112,7 @@ def collect_trajectory(world, camera: PinholeCamera, config: CollectConfig, cate
     """Trajectory ``index`` of ``category``; redone with the next attempt seed after a divergence."""
     garment = make_garment(category, config.seed * 1_000_000 + index, config.resolution)
     planning = downsample(garment)
-    episode = EpisodeParams(num_random_actions=config.num_random_actions)
+    episode = EpisodeParams(num_random_actions=config.num_random_actions, rest_speed=config.rest_speed)
     for attempt in range(config.max_attempts):
         rng = np.random.default_rng([config.seed, CATEGORIES.index(category), index, attempt])
         try:
@@ -172,6 +175,11 @@ def update_manifest(directory: Path, config: CollectConfig) -> dict:
     return read_manifest(directory)
 
 
+#: Fields added after collections were made, and what a manifest without them was made with: no
+#: bending springs; initial states recentred after a fixed settling, not settled to rest (None).
+FIELDS_OF_OLDER_MANIFESTS = {"bending_stiffness": 0.0, "rest_speed": None}
+
+
 def check_resumable(directory: Path, config: CollectConfig) -> None:
     """Refuse to resume a collection made with other settings (names the differing field)."""
     path = directory / MANIFEST
@@ -184,8 +192,9 @@ def check_resumable(directory: Path, config: CollectConfig) -> None:
     for key, value in config.to_json().items():
         if key in ("trajectories",):
             continue  # asking for more (or fewer) trajectories extends (or stops) the same collection
-        if stored.get(key) != value:
-            raise SystemExit(f"medor-collect: {path}: field '{key}' is {stored.get(key)!r} there but {value!r} "
+        there = stored.get(key, FIELDS_OF_OLDER_MANIFESTS.get(key))
+        if there != value:
+            raise SystemExit(f"medor-collect: {path}: field '{key}' is {there!r} there but {value!r} "
                              "now; use another --out or the same settings")
 
 
@@ -193,7 +202,7 @@ _WORKER: dict = {}
 
 
 def _init_worker(config: CollectConfig) -> None:
-    _WORKER["world"] = make_world(WorldConfig(backend=config.backend))
+    _WORKER["world"] = make_world(WorldConfig.with_bending(config.backend, config.bending_stiffness))
     _WORKER["camera"] = PinholeCamera.top_down(config.image_size, config.image_size, config.fov_deg)
     _WORKER["config"] = config
 
@@ -275,6 +284,8 @@ def main(argv: list[str] | None = None) -> int:
     for name in ("resolution", "fov_deg"):
         parser.add_argument("--" + name.replace("_", "-"), type=float, default=getattr(defaults, name))
     parser.add_argument("--backend", default=defaults.backend, choices=("mujoco", "pybullet"))
+    parser.add_argument("--bending-stiffness", type=float, default=defaults.bending_stiffness,
+                        help="MuJoCo bending springs, N/m (0 = none)")
     args = parser.parse_args(argv)
     if args.preview:
         preview(args.out, args.preview)
@@ -285,7 +296,7 @@ def main(argv: list[str] | None = None) -> int:
                                length=args.length, shard_size=args.shard_size, seed=args.seed, backend=args.backend,
                                resolution=args.resolution, image_size=args.image_size, fov_deg=args.fov_deg,
                                move_steps=args.move_steps, settle_steps=args.settle_steps,
-                               num_random_actions=args.num_random_actions)
+                               num_random_actions=args.num_random_actions, bending_stiffness=args.bending_stiffness)
     except ValueError as error:
         parser.error(f"--{error}")
     start = time.perf_counter()

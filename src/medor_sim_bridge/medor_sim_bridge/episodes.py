@@ -9,7 +9,8 @@ Protocol (paper and MEDOR's SoftGym fork, DESIGN.md section 6):
   of the 200 x 200 model image (0.067-0.40 m at 45 degrees and 0.65 m; counted in the reference
   code's 720 px image, 0.019-0.11 m, the crumpled states kept C_0 / C_max near 0.8, too flat for
   the 0.7 test-state filter), random horizontal direction, place ``place_lift`` above the pick and
-  inside the workspace;
+  inside the workspace; the cloth settled until at rest (``settle_until_rest``) and recentred in
+  the workspace;
 - flattened pose: the canonical pose laid front up (its top towards +y) and dropped at 10 g
   (paper); C_max is its coverage;
 - canonical goal set: the canonical pose rotated about its vertical axis by k 360 / order
@@ -65,6 +66,14 @@ class EpisodeParams:
     flatten_settle_s: float = 0.6
     max_coverage_ratio: float = 0.7  # flattening test states: C_0 / C_max below this
     max_attempts: int = 20  # per test state, to find one that passes the ratio
+    # an initial state is settled until no vertex moves faster than ``rest_speed`` (checked every
+    # 0.1 s, at most ``rest_max_s``) before it is recentred. Measured on the table's 10 Shirt test
+    # states, loaded again and left alone 3 s: as saved before (the primitive's 0.3 s settle, then the
+    # recentring, which zeroes the velocities) they moved 10.5 mm a vertex and gained NI +0.069 on
+    # average with no action (two of them +0.25, +0.26); settled to 5 mm/s (3 s at most) 2.4 mm and
+    # +0.012; to 2 mm/s (5 s at most; 0.9-5 s taken) 0.6 mm and +0.000
+    rest_speed: float = 0.002  # m/s
+    rest_max_s: float = 5.0
 
     @property
     def metres_per_reference_pixel(self) -> float:
@@ -82,6 +91,21 @@ def drop(world: ClothWorld, positions: np.ndarray, gravity_scale: float, seconds
         world.set_gravity_scale(1.0)
     world.settle(0.05, control_dt)
     return world.positions()
+
+
+def settle_until_rest(world: ClothWorld, speed: float, max_seconds: float, interval: float = 0.1,
+                      control_dt: float = PrimitiveParams.control_dt) -> float:
+    """Let the cloth settle until no vertex moved faster than ``speed`` (m/s) over the last
+    ``interval`` s, or for ``max_seconds``; returns the seconds settled."""
+    settled, before = 0.0, world.positions()
+    while settled < max_seconds - 1e-9:
+        world.settle(interval, control_dt)
+        settled += interval
+        after = world.positions()
+        if np.abs(after - before).max() <= speed * interval:
+            break
+        before = after
+    return settled
 
 
 def flattened_pose(world: ClothWorld, garment: Garment, params: EpisodeParams, yaw: float = 0.0,
@@ -166,8 +190,9 @@ def random_initial_state(world: ClothWorld, garment: Garment, camera: PinholeCam
             world.pick_and_place(pick, place, primitive)
         except NothingToGrabError:
             continue
-    # slide the cloth back to the centre of the workspace (a rigid shift in the table plane), so
-    # that drops and drags never leave it half outside the camera's view
+    settle_until_rest(world, params.rest_speed, params.rest_max_s, control_dt=primitive.control_dt)
+    # slide the cloth back to the centre of the workspace (a rigid shift in the table plane, at rest),
+    # so that drops and drags never leave it half outside the camera's view
     positions = world.positions()
     positions[:, :2] -= (positions[:, :2].max(axis=0) + positions[:, :2].min(axis=0)) / 2
     world.set_positions(positions)
@@ -187,6 +212,7 @@ class TestState:
     coverage_0: float
     coverage_max: float
     goals: np.ndarray
+    bending_stiffness: float = 0.0  # MuJoCo bending springs of the world that made it, N/m (files without: 0)
 
     def garment(self) -> Garment:
         return make_garment(self.category, self.garment_seed, self.resolution)
@@ -225,7 +251,7 @@ def generate_test_state(world: ClothWorld, camera: PinholeCamera, spec: TestStat
         coverage_0 = projected_area(positions, garment.faces)
         if spec.task != "flattening" or coverage_0 < spec.params.max_coverage_ratio * coverage_max:
             return TestState(spec.category, garment_seed, spec.resolution, positions.astype(np.float32),
-                             float(coverage_0), float(coverage_max), goals)
+                             float(coverage_0), float(coverage_max), goals, float(world.bending_stiffness))
     raise RuntimeError(f"{spec.category} state {index}: no initial state with C_0 / C_max < "
                        f"{spec.params.max_coverage_ratio} in {spec.params.max_attempts} attempts")
 
@@ -245,7 +271,8 @@ def save_test_states(path: str | Path, states: list[TestState]) -> None:
         arrays[f"positions_{i}"] = state.positions
         arrays[f"goals_{i}"] = state.goals
         meta.append({"category": state.category, "garment_seed": state.garment_seed, "resolution": state.resolution,
-                     "coverage_0": state.coverage_0, "coverage_max": state.coverage_max})
+                     "coverage_0": state.coverage_0, "coverage_max": state.coverage_max,
+                     "bending_stiffness": state.bending_stiffness})
     arrays["meta"] = np.array(json.dumps(meta))
     tmp = path.with_name(path.name + ".tmp.npz")
     np.savez_compressed(tmp, **arrays)
@@ -256,7 +283,8 @@ def load_test_states(path: str | Path) -> list[TestState]:
     with np.load(path) as data:
         meta = json.loads(str(data["meta"]))
         return [TestState(m["category"], m["garment_seed"], m["resolution"], data[f"positions_{i}"],
-                          m["coverage_0"], m["coverage_max"], data[f"goals_{i}"]) for i, m in enumerate(meta)]
+                          m["coverage_0"], m["coverage_max"], data[f"goals_{i}"], m.get("bending_stiffness", 0.0))
+                for i, m in enumerate(meta)]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -266,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
     from tqdm import tqdm
 
     from medor_core.types import CATEGORIES, TASKS
-    from medor_sim_bridge.world import WorldConfig, make_world
+    from medor_sim_bridge.world import DEFAULT_BENDING_STIFFNESS, WorldConfig, make_world
 
     parser = argparse.ArgumentParser(description=main.__doc__.strip("`").split(": ", 1)[1])
     parser.add_argument("--category", required=True, choices=CATEGORIES)
@@ -275,9 +303,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--resolution", type=float, default=DEFAULT_RESOLUTION_M)
     parser.add_argument("--backend", default="mujoco", choices=("mujoco", "pybullet"))
+    parser.add_argument("--bending-stiffness", type=float, default=DEFAULT_BENDING_STIFFNESS,
+                        help="MuJoCo bending springs, N/m (0 = none)")
     parser.add_argument("--out", required=True, help=".npz file (written atomically)")
     args = parser.parse_args(argv)
-    world = make_world(WorldConfig(backend=args.backend))
+    world = make_world(WorldConfig.with_bending(args.backend, args.bending_stiffness))
     camera = PinholeCamera.top_down()
     spec = TestStateSpec(args.category, args.task, args.count, args.seed, args.resolution)
     states = [generate_test_state(world, camera, spec, index) for index in tqdm(range(args.count), unit="state")]

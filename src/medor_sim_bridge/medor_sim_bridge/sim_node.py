@@ -61,7 +61,7 @@ from medor_core.worker import Worker, await_job
 from medor_core.workspace import CAMERA_OPTICAL_FRAME
 from medor_sim_bridge.sim_session import SimConfig, SimSession
 from medor_sim_bridge.simulated_rollouts import SimulatedRollouts, simulated_rollouts_from_session
-from medor_sim_bridge.world import BACKENDS, PrimitiveParams, WorldConfig
+from medor_sim_bridge.world import BACKENDS, PrimitiveParams
 
 #: The largest request /sim/predict_rollouts takes: each candidate is a full simulated pick-and-place.
 MAX_SIMULATED_ROLLOUTS = 200
@@ -86,6 +86,8 @@ PARAMETERS = [
                   low=0.0, high=2.0),
     ParameterSpec("min_visible_fraction", SimConfig.min_visible_fraction,
                   "a goal that leaves less of the cloth in the camera's view is undone", low=0.0, high=1.0),
+    ParameterSpec("bending_stiffness", SimConfig.bending_stiffness,
+                  "mujoco: bending springs across every inner edge, N/m (0 = no bending stiffness; pybullet: ignored)", low=0.0, high=30.0),
     ParameterSpec("test_state_file", SimConfig.test_state_file,
                   "saved test states (.npz) for initial_state_mode test_set"),
     ParameterSpec("state_file", SimConfig.state_file,
@@ -101,7 +103,7 @@ PARAMETERS = [
 
 _CONFIG_FIELDS = ("backend", "category", "seed", "task", "initial_state_mode", "resolution", "image_width",
                   "image_height", "fov_deg", "camera_height", "workspace_half_extent", "max_place_height",
-                  "min_visible_fraction", "test_state_file", "state_file")
+                  "min_visible_fraction", "bending_stiffness", "test_state_file", "state_file")
 
 
 class SimNode(Node):
@@ -128,7 +130,7 @@ class SimNode(Node):
             goal_service_qos_profile=GOAL_SERVICE_QOS, cancel_service_qos_profile=GOAL_SERVICE_QOS)
         self.create_service(ResetEpisode, RESET_SERVICE, self.on_reset,
                             callback_group=MutuallyExclusiveCallbackGroup())
-        self.simulated = SimulatedRollouts(WorldConfig(backend=config.backend), primitive)
+        self.simulated = SimulatedRollouts(config.world_config(), primitive)
         self.create_service(PredictRollouts, SIM_ROLLOUTS_SERVICE, self.on_simulated_rollouts,
                             callback_group=MutuallyExclusiveCallbackGroup())
         if values["idle_publish_hz"] > 0:

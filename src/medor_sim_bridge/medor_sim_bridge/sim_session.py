@@ -64,6 +64,7 @@ from medor_sim_bridge.garments import DEFAULT_RESOLUTION_M, Garment, PlanningMes
 from medor_sim_bridge.world import (
     BACKENDS,
     DEFAULT_BACKEND,
+    DEFAULT_BENDING_STIFFNESS,
     NothingToGrabError,
     PrimitiveParams,
     SimulationDivergedError,
@@ -89,6 +90,7 @@ class SimConfig:
     workspace_half_extent: float = WORKSPACE_HALF_EXTENT_M
     max_place_height: float = MAX_PLACE_HEIGHT_M
     min_visible_fraction: float = 0.5  # an action leaving less of the cloth in view is undone
+    bending_stiffness: float = DEFAULT_BENDING_STIFFNESS  # MuJoCo bending springs, N/m (0 = none; pybullet: ignored)
     test_state_file: str = ""
     state_file: str = ""  # "" = do not save or resume the episode
     primitive: PrimitiveParams = field(default_factory=PrimitiveParams)
@@ -99,6 +101,10 @@ class SimConfig:
             raise ValueError(f"backend: {self.backend!r} is not one of {BACKENDS}")
         if self.category not in CLOTH_KINDS:
             raise ValueError(f"category: {self.category!r} is not one of {CLOTH_KINDS}")
+
+    def world_config(self) -> WorldConfig:
+        """The physics of this session's world (and of the simulated rollouts beside it)."""
+        return WorldConfig.with_bending(self.backend, self.bending_stiffness)
 
 
 @dataclass(frozen=True, eq=False)
@@ -124,7 +130,7 @@ class SimSession:
         self.config = config
         self.camera = PinholeCamera.top_down(config.image_width, config.image_height, config.fov_deg,
                                              config.camera_height)
-        self.world = make_world(WorldConfig(backend=config.backend))
+        self.world = make_world(config.world_config())
         self.lock = threading.Lock()
         self.garment: Garment | None = None
         self.planning: PlanningMesh | None = None
@@ -147,6 +153,10 @@ class SimSession:
                     if request.test_state_index >= len(states):
                         return EpisodeResult(False, f"test_state_index {request.test_state_index} >= {len(states)} states")
                     state = states[request.test_state_index]
+                    if state.bending_stiffness != self.world.bending_stiffness:
+                        return EpisodeResult(False, f"{self.config.test_state_file}: state {request.test_state_index} "
+                                             f"was made with bending_stiffness {state.bending_stiffness}, this "
+                                             f"simulator has {self.world.bending_stiffness} (it would not be at rest)")
                     self._load(state.garment())
                     self.world.set_positions(state.positions)
                 else:

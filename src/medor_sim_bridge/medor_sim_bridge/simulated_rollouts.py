@@ -185,7 +185,7 @@ def simulated_rollouts_from_session(session, request: RolloutRequest, rollouts: 
         refused, keep = executor_mirror(session, request) if mirror_execute else (None, None)
     owned = rollouts is None
     if owned:
-        rollouts = SimulatedRollouts(WorldConfig(backend=session.config.backend), session.config.primitive)
+        rollouts = SimulatedRollouts(session.config.world_config(), session.config.primitive)
     try:
         return rollouts(garment, positions, registration, request, refused=refused, keep=keep)
     finally:

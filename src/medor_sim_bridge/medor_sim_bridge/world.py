@@ -31,13 +31,13 @@ from __future__ import annotations
 import abc
 import os
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from medor_core.topology import edge_lengths, unique_edges
+from medor_core.topology import edge_lengths, hinges, unique_edges
 from medor_sim_bridge.garments import Garment
 
 BACKENDS = ("mujoco", "pybullet")
@@ -73,6 +73,10 @@ class DivergenceLimits:
     max_edge_stretch: float = 2.5  # edge length / rest length
 
 
+#: MuJoCo bending springs of the default physics, N/m (``MujocoParams.bending_stiffness``).
+DEFAULT_BENDING_STIFFNESS = 1.0
+
+
 @dataclass(frozen=True)
 class MujocoParams:
     timestep: float = 0.002
@@ -85,6 +89,30 @@ class MujocoParams:
     friction: float = 0.8
     areal_density: float = 0.2  # kg / m^2 of one layer
     grab_solref: tuple[float, float] = (0.004, 1.0)
+    # Bending springs (see ``bending_springs``): stiffness k in N/m of each spring (force k x its
+    # change of length), damping in N s/m along it. 0 = no bending term, the cloth has no bending
+    # stiffness (bit-identical to the backend before the term existed). The forces are explicit:
+    # stable while (springs per vertex ~6) x k dt^2 / vertex mass stays well below 1; vertex mass =
+    # areal_density x area / V, ~5e-5-8e-5 kg at the default resolution. The default (1 N/m) was
+    # chosen by medor-eval on 10 unseen states at rest per category: the Oracle's flattening NI
+    # after 3 went from 0.08 to 0.53 (Shirt) and from 0.15 to 0.39 (Trousers) (docs/planning.md).
+    bending_stiffness: float = DEFAULT_BENDING_STIFFNESS
+    bending_damping: float = 0.0
+
+
+def mujoco_overrides(items: list[str]) -> dict:
+    """``NAME=VALUE`` strings as ``MujocoParams`` field overrides (tuples as comma-separated values),
+    for ``dataclasses.replace``; ValueError names an unknown field."""
+    defaults = MujocoParams()
+    names = [f.name for f in fields(MujocoParams)]
+    overrides = {}
+    for item in items:
+        name, _, value = item.partition("=")
+        if name not in names:
+            raise ValueError(f"{item!r}: {name!r} is not a MujocoParams field ({', '.join(names)})")
+        default = getattr(defaults, name)
+        overrides[name] = tuple(float(v) for v in value.split(",")) if isinstance(default, tuple) else type(default)(value)
+    return overrides
 
 
 @dataclass(frozen=True)
@@ -113,6 +141,35 @@ class PickPlaceResult:
     picker: np.ndarray
 
 
+def bending_springs(garment: Garment) -> tuple[np.ndarray, np.ndarray]:
+    """Bending springs of mass-spring cloth: (H, 2) vertex pairs and (H,) float64 rest lengths, m.
+
+    For every mesh edge shared by exactly two triangles, a spring joins the two vertices opposite it;
+    its rest length is their distance with the two triangles unfolded flat (from the rest edge
+    lengths: the rest pose of a garment is inflated, its flat pattern is the rest state of the
+    cloth). Edges on a seam (the two triangles on different layers) get none: the flat rest pose of a
+    seam is folded, sewn layers lying on each other."""
+    p = garment.rest_positions.astype(np.float64)
+    layer = garment.layer.astype(np.int64)
+    a, b, c, d = hinges(garment.faces).T
+    same_layer = np.sign(layer[a] + layer[b] + layer[c]) == np.sign(layer[a] + layer[b] + layer[d])
+    a, b, c, d = a[same_layer], b[same_layer], c[same_layer], d[same_layer]
+
+    def length(i, j):
+        return np.linalg.norm(p[i] - p[j], axis=1)
+
+    ab = length(a, b)
+
+    def apex(ac, bc):  # the third vertex with a at (0, 0) and b at (ab, 0): (x, |y|)
+        x = (ac ** 2 - bc ** 2 + ab ** 2) / (2 * ab)
+        return x, np.sqrt(np.maximum(ac ** 2 - x ** 2, 0.0))
+
+    xc, yc = apex(length(a, c), length(b, c))
+    xd, yd = apex(length(a, d), length(b, d))
+    rest = np.hypot(xc - xd, yc + yd)  # unfolded flat: c and d on opposite sides of the edge
+    return np.column_stack([c, d]), rest
+
+
 def garment_area(garment: Garment) -> float:
     p = garment.rest_positions.astype(np.float64)
     f = garment.faces
@@ -123,6 +180,9 @@ class ClothWorld(abc.ABC):
     """One garment on a table with a picker. Subclasses implement the physics calls."""
 
     backend: str = ""
+
+    #: MuJoCo's bending-spring stiffness, N/m (``MujocoParams.bending_stiffness``); 0 for other backends.
+    bending_stiffness = 0.0
 
     def __init__(self, limits: DivergenceLimits = DivergenceLimits()):
         self.limits = limits
@@ -287,6 +347,10 @@ class MujocoClothWorld(ClothWorld):
         self._model = self._data = None
 
     @property
+    def bending_stiffness(self) -> float:
+        return self.params.bending_stiffness
+
+    @property
     def timestep(self) -> float:
         return self.params.timestep
 
@@ -329,6 +393,15 @@ class MujocoClothWorld(ClothWorld):
         self._grab_ids = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_EQUALITY, f"grab{i}")
                                    for i in range(garment.num_vertices)])
         self._vertex_start = int(model.flex_vertadr[0])
+        self._data.qfrc_applied[:] = 0.0
+        self._bending = None
+        if self.params.bending_stiffness > 0.0:
+            pairs, rest = bending_springs(garment)
+            n, h = garment.num_vertices, len(pairs)
+            # (V, H) incidence: + at the spring's first vertex, - at its second
+            incidence = coo_matrix((np.r_[np.ones(h), -np.ones(h)], (pairs.T.ravel(), np.tile(np.arange(h), 2))),
+                                   shape=(n, h)).tocsr()
+            self._bending = (pairs, rest, incidence)
         self.set_positions(positions)
 
     def set_positions(self, positions: np.ndarray) -> None:
@@ -349,7 +422,27 @@ class MujocoClothWorld(ClothWorld):
     def _physics_step(self) -> None:
         import mujoco
 
+        if self._bending is not None:
+            self._apply_bending()
         mujoco.mj_step(self._model, self._data)
+
+    def _apply_bending(self) -> None:
+        """Bending-spring forces (``bending_springs``) into ``qfrc_applied`` at the vertex dofs.
+
+        Written by hand because MuJoCo's own flex bending (``elasticity elastic2d="bend"``) needs
+        the ``discrete``/Euler integrator and this backend runs ``implicitfast``; the forces are
+        therefore explicit in the step (see ``MujocoParams.bending_stiffness`` for the stable range)."""
+        data, p = self._data, self.params
+        pairs, rest, incidence = self._bending
+        positions = data.qpos[self._qpos_index] + self._body_origin
+        velocities = data.qvel[self._qvel_index]
+        delta = positions[pairs[:, 1]] - positions[pairs[:, 0]]
+        length = np.linalg.norm(delta, axis=1)
+        direction = delta / np.maximum(length, 1e-12)[:, None]
+        tension = p.bending_stiffness * (length - rest)
+        if p.bending_damping > 0.0:
+            tension += p.bending_damping * ((velocities[pairs[:, 1]] - velocities[pairs[:, 0]]) * direction).sum(axis=1)
+        data.qfrc_applied[self._qvel_index] = incidence @ (tension[:, None] * direction)
 
     def _attach(self, vertices: np.ndarray, picker_position: np.ndarray) -> None:
         import mujoco
@@ -464,6 +557,13 @@ class WorldConfig:
     mujoco: MujocoParams = field(default_factory=MujocoParams)
     pybullet: PybulletParams = field(default_factory=PybulletParams)
     limits: DivergenceLimits = field(default_factory=DivergenceLimits)
+
+    @classmethod
+    def with_bending(cls, backend: str = DEFAULT_BACKEND,
+                     bending_stiffness: float = DEFAULT_BENDING_STIFFNESS) -> "WorldConfig":
+        """The default world of ``backend`` with MuJoCo's bending springs at ``bending_stiffness`` N/m
+        (the pybullet backend has its own bending and ignores it)."""
+        return cls(backend=backend, mujoco=MujocoParams(bending_stiffness=float(bending_stiffness)))
 
 
 def make_world(config: WorldConfig = WorldConfig()) -> ClothWorld:
