@@ -106,10 +106,9 @@ def test_a_test_state_records_its_bending_springs_and_a_simulator_with_others_re
     assert same.reset(request).success
     np.testing.assert_allclose(same.world.positions(), states[0].positions, atol=1e-6)
     same.close()
-    from medor_bringup.eval import EvalSettings
     from medor_sim_bridge.world import DEFAULT_BENDING_STIFFNESS, MujocoParams
 
-    assert SimConfig().bending_stiffness == EvalSettings.bending_stiffness == DEFAULT_BENDING_STIFFNESS
+    assert SimConfig().bending_stiffness == DEFAULT_BENDING_STIFFNESS
     assert MujocoParams().bending_stiffness == DEFAULT_BENDING_STIFFNESS == 1.0
 
 

@@ -100,7 +100,7 @@ def test_test_states_made_under_other_physics_are_refused_naming_the_file(smoke,
     run = subprocess.run(eval_command(out, "--smoke", "--bending-stiffness", "0"), capture_output=True, text=True,
                          timeout=300)
     assert run.returncode == 2, run.stdout + run.stderr
-    assert "shirt-flattening.npz: test states made with bending_stiffness [1.0], this run has 0.0" in run.stderr
+    assert "shirt-flattening.npz: test states made with bending_stiffness 1, this simulator has 0" in run.stderr
     assert not results(out)
 
 

@@ -38,7 +38,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +58,7 @@ from medor_bringup.evaluation import (
 )
 from medor_bringup.processes import NodeProcess, parse_node_params, start_node, stop_nodes
 from medor_core.domain import claim_domain
+from medor_sim_bridge.world import DEFAULT_BENDING_STIFFNESS
 
 #: Garment seeds of the test states: seed * 100 000 + index (episodes.generate_test_state).
 TEST_SEED = 20
@@ -76,8 +77,8 @@ class EvalSettings:
     resolution: float = 0.018
     move_steps: int = 50
     settle_steps: int = 30
-    bending_stiffness: float = 1.0  # sim_node's MuJoCo bending springs, N/m (world.DEFAULT_BENDING_STIFFNESS;
-    # the test states are made with it)
+    bending_stiffness: float = DEFAULT_BENDING_STIFFNESS  # sim_node's MuJoCo bending springs, N/m (the test states
+    # are made with it)
     early_stop: bool = False
     timeout_s: float = 900.0
     perception_params: dict = field(default_factory=dict)
@@ -96,7 +97,8 @@ def make_test_states(out: Path, categories, tasks, count: int, seed: int, resolu
     from tqdm import tqdm
 
     from medor_core.camera import PinholeCamera
-    from medor_sim_bridge.episodes import TestStateSpec, generate_test_state, load_test_states, save_test_states
+    from medor_sim_bridge.episodes import (TestStateSpec, generate_test_state, load_test_states, physics_mismatch,
+                                           save_test_states)
     from medor_sim_bridge.world import WorldConfig, make_world
 
     world = None
@@ -105,10 +107,9 @@ def make_test_states(out: Path, categories, tasks, count: int, seed: int, resolu
             path = test_state_file(out, category, task)
             if path.exists():
                 saved = load_test_states(path)
-                made_with = {state.bending_stiffness for state in saved}
-                if made_with != {bending_stiffness}:
-                    raise ValueError(f"{path}: test states made with bending_stiffness {sorted(made_with)}, this run "
-                                     f"has {bending_stiffness}: use another --out")
+                mismatch = physics_mismatch(path, saved, bending_stiffness)
+                if mismatch:
+                    raise ValueError(f"{mismatch}: use another --out")
                 if len(saved) >= count:
                     continue
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -483,17 +484,7 @@ def run_in_workers(args, todo: list[Episode], settings: EvalSettings) -> None:
     processes = []
     for w, share in enumerate(s for s in shares if s):
         spec = Path(tempfile.mkstemp(prefix="medor-eval-worker-", suffix=".json")[1])
-        spec.write_text(json.dumps({"episodes": [vars(e) for e in share],
-                                    "settings": {"actions": settings.actions, "candidates": settings.candidates,
-                                                 "ceiling_candidates": settings.ceiling_candidates,
-                                                 "model": settings.model, "checkpoint": settings.checkpoint,
-                                                 "resolution": settings.resolution, "early_stop": settings.early_stop,
-                                                 "move_steps": settings.move_steps,
-                                                 "settle_steps": settings.settle_steps,
-                                                 "bending_stiffness": settings.bending_stiffness,
-                                                 "perception_params": settings.perception_params,
-                                                 "dynamics_params": settings.dynamics_params,
-                                                 "planner_params": settings.planner_params}}))
+        spec.write_text(json.dumps({"episodes": [vars(e) for e in share], "settings": asdict(settings)}))
         domain = claim_domain(preferred_domain() + w)  # held by this process until the workers end
         print(f"medor-eval: worker {w + 1} on ROS domain {domain}", flush=True)
         env = {**os.environ, "ROS_DOMAIN_ID": str(domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}

@@ -279,6 +279,17 @@ def save_test_states(path: str | Path, states: list[TestState]) -> None:
     os.replace(tmp, path)
 
 
+def physics_mismatch(path: str | Path, states: list[TestState], bending_stiffness: float) -> str | None:
+    """Why ``states`` (loaded from ``path``) cannot start episodes in a simulator with MuJoCo bending
+    springs of ``bending_stiffness`` N/m (states made under other physics are not at rest there);
+    None if they can."""
+    made_with = sorted({state.bending_stiffness for state in states})
+    if made_with in ([], [bending_stiffness]):
+        return None
+    return (f"{path}: test states made with bending_stiffness {', '.join(f'{k:g}' for k in made_with)}, this "
+            f"simulator has {bending_stiffness:g} (they would not be at rest in it)")
+
+
 def load_test_states(path: str | Path) -> list[TestState]:
     with np.load(path) as data:
         meta = json.loads(str(data["meta"]))

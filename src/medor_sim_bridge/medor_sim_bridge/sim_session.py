@@ -58,6 +58,7 @@ from medor_sim_bridge.episodes import (
     flattened_pose,
     folded_in_half,
     load_test_states,
+    physics_mismatch,
     random_initial_state,
 )
 from medor_sim_bridge.garments import DEFAULT_RESOLUTION_M, Garment, PlanningMesh, downsample, make_garment
@@ -153,10 +154,9 @@ class SimSession:
                     if request.test_state_index >= len(states):
                         return EpisodeResult(False, f"test_state_index {request.test_state_index} >= {len(states)} states")
                     state = states[request.test_state_index]
-                    if state.bending_stiffness != self.world.bending_stiffness:
-                        return EpisodeResult(False, f"{self.config.test_state_file}: state {request.test_state_index} "
-                                             f"was made with bending_stiffness {state.bending_stiffness}, this "
-                                             f"simulator has {self.world.bending_stiffness} (it would not be at rest)")
+                    mismatch = physics_mismatch(self.config.test_state_file, [state], self.world.bending_stiffness)
+                    if mismatch:
+                        return EpisodeResult(False, f"state {request.test_state_index}: {mismatch}")
                     self._load(state.garment())
                     self.world.set_positions(state.positions)
                 else:
