@@ -112,6 +112,27 @@ def test_a_test_state_records_its_bending_springs_and_a_simulator_with_others_re
     assert MujocoParams().bending_stiffness == DEFAULT_BENDING_STIFFNESS == 1.0
 
 
+def test_an_episode_saved_under_other_bending_springs_is_not_resumed(tmp_path):
+    from medor_core.types import EpisodeRequest
+    from medor_sim_bridge.sim_session import SimConfig, SimSession
+
+    config = SimConfig(category="Sheet", resolution=0.03, image_width=48, image_height=48,
+                       state_file=str(tmp_path / "episode.npz"))
+    saving = SimSession(dataclasses.replace(config, bending_stiffness=2.0))
+    assert saving.reset(EpisodeRequest(category="Sheet", task="flattening", initial_state_mode="flat")).success
+    saved = saving.world.positions()
+    saving.close()
+    other = SimSession(config)
+    with pytest.raises(ValueError, match=r"episode.npz: cannot resume from it: field 'bending_stiffness' is 2 there, "
+                                         r"this simulator has 1"):
+        other.resume()
+    other.close()
+    same = SimSession(dataclasses.replace(config, bending_stiffness=2.0))
+    assert same.resume().success
+    np.testing.assert_allclose(same.world.positions(), saved, atol=1e-6)
+    same.close()
+
+
 def test_flattening_states_that_are_too_flat_are_refused():
     spec = TestStateSpec("Skirt", "flattening", count=1, resolution=0.03,
                          params=EpisodeParams(**{**QUICK.__dict__, "max_coverage_ratio": 0.01, "max_attempts": 1}))

@@ -15,7 +15,8 @@ cancel request (``should_stop``) releases the cloth where it is and lets it sett
 
 With ``state_file`` set, the episode (garment, positions, request) is saved there atomically after
 every reset and every executed goal, and a new session resumes from it: a sim_node restarted after
-a crash goes on with the episode it had, from the state before the goal it was executing.
+a crash goes on with the episode it had, from the state before the goal it was executing (a file
+saved under other bending springs is refused, naming the field).
 """
 
 from __future__ import annotations
@@ -195,7 +196,8 @@ class SimSession:
         path = Path(self.config.state_file)
         path.parent.mkdir(parents=True, exist_ok=True)
         meta = {"format": _STATE_FORMAT, "category": self.garment.category, "seed": int(self.garment.seed),
-                "resolution": float(self.garment.resolution), "episode": dataclasses.asdict(self.episode)}
+                "resolution": float(self.garment.resolution), "bending_stiffness": float(self.world.bending_stiffness),
+                "episode": dataclasses.asdict(self.episode)}
         tmp = path.with_name(f".{path.name}.tmp.npz")
         np.savez(tmp, meta=np.array(json.dumps(meta)), positions=self.world.positions().astype(np.float64))
         os.replace(tmp, path)
@@ -214,6 +216,10 @@ class SimSession:
                 raise ValueError(f"field 'format' is {meta.get('format')!r}, expected {_STATE_FORMAT}")
             garment = make_garment(meta["category"], int(meta["seed"]), float(meta["resolution"]))
             episode = EpisodeRequest(**meta["episode"])
+            saved_under = float(meta.get("bending_stiffness", 0.0))  # files from before the springs: none
+            if saved_under != self.world.bending_stiffness:
+                raise ValueError(f"field 'bending_stiffness' is {saved_under:g} there, this simulator has "
+                                 f"{self.world.bending_stiffness:g} (the saved cloth would not be at rest in it)")
             if positions.shape != (garment.num_vertices, 3):
                 raise ValueError(f"field 'positions' has shape {positions.shape}, the garment has "
                                  f"{garment.num_vertices} vertices")
