@@ -1,5 +1,5 @@
 """run_node and Worker: a node ends cleanly on SIGTERM at any moment of its life, its constructor
-included, and on SIGINT once it is up, and leaves no thread behind."""
+included, and on SIGINT once it spins, and leaves no thread behind."""
 
 from __future__ import annotations
 
@@ -12,8 +12,9 @@ from medor_core.worker import Worker
 
 # A node built like the real ones (a worker created before its service, timer and publisher, stopped
 # by destroy_node), started once and signalled after 0.5 s, then started and signalled RUNS times in
-# the same process at a random moment between EARLIEST and LATEST s after its start: in the
-# constructor, between the executor's checks or in a callback.
+# the same process at a random moment of its first 40 ms ("from_start": in rclpy.init, the
+# constructor, between the executor's checks or in a callback) or of the 40 ms after its first
+# callback ("once_up").
 SIGNAL_AT_RANDOM_MOMENTS = textwrap.dedent("""
     import os, random, signal, sys, threading
     import rclpy
@@ -23,29 +24,34 @@ SIGNAL_AT_RANDOM_MOMENTS = textwrap.dedent("""
     from medor_core.node_main import run_node
     from medor_core.worker import Worker
 
+    ARMED = []  # "once_up": the signal's timer, started by the spinning node's first callback
+
     class Node(RosNode):
         def __init__(self, argv):
             super().__init__("signalled")
             self.worker = Worker("signalled worker")
             self.create_service(Trigger, "signalled_trigger", lambda request, response: response)
-            self.create_timer(0.002, lambda: self.worker.submit(sum, (1, 2)))
+            self.create_timer(0.002, self.tick)
             self.create_publisher(String, "signalled_topic", 1).publish(String(data="up"))
+
+        def tick(self):
+            if ARMED:
+                ARMED.pop().start()
+            self.worker.submit(sum, (1, 2))
 
         def destroy_node(self):
             self.worker.stop()
             return super().destroy_node()
 
     random.seed(20261217)
-    which, earliest, latest, runs = getattr(signal, sys.argv[1]), float(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
-    # one run signalled well after its start first: it imports what the node loads lazily (message
-    # type support, executor internals); an import cut short by a signal cannot be redone in the same
-    # process ("cannot load module more than once per process"), which a real node never tries
-    threading.Timer(0.5, os.kill, (os.getpid(), which)).start()
-    assert run_node(Node, "signalled", ["signalled"]) == 0
-    failures = []
-    for attempt in range(runs):
-        timer = threading.Timer(random.uniform(earliest, latest), os.kill, (os.getpid(), which))
-        timer.start()
+    which, moment, runs = getattr(signal, sys.argv[1]), sys.argv[2], int(sys.argv[3])
+
+    def run(delay):
+        timer = threading.Timer(delay, os.kill, (os.getpid(), which))
+        if moment == "once_up":
+            ARMED.append(timer)
+        else:
+            timer.start()
         try:
             code = run_node(Node, "signalled", ["signalled"])
         except BaseException as error:
@@ -54,8 +60,13 @@ SIGNAL_AT_RANDOM_MOMENTS = textwrap.dedent("""
             timer.join()
         except KeyboardInterrupt:  # known, not fixed: rclpy passes SIGINT on to Python after its shutdown,
             pass                   # so its KeyboardInterrupt can land after run_node returned
-        if code != 0:
-            failures.append(code)
+        return code
+
+    # one run signalled well after its start first: it imports what the node loads lazily (message
+    # type support, executor internals); an import cut short by a signal cannot be redone in the same
+    # process ("cannot load module more than once per process"), which a real node never tries
+    assert run(0.5) == 0
+    failures = [code for code in (run(random.uniform(0.0, 0.04)) for _ in range(runs)) if code != 0]
     print("failures", len(failures), failures[:3], flush=True)
     print("threads left", [t.name for t in threading.enumerate() if t.name == "signalled worker"])
 """)
@@ -77,18 +88,18 @@ def test_a_worker_starts_its_thread_with_the_first_job_and_stop_joins_it():
     assert worker.submit(order.append, 5).cancelled()  # a stopped worker takes no more jobs
 
 
-def test_sigterm_at_any_moment_and_sigint_once_up_end_a_node_quietly_and_leave_no_thread():
+def test_sigterm_at_any_moment_and_sigint_once_spinning_end_a_node_quietly_and_leave_no_thread():
     # Before run_node took an RCLError from the shut-down context for the shutdown it is, 7 of 100
     # SIGTERMs ended in a traceback; before the worker started with its first job, a constructor cut
     # short left the worker's thread running and the process never exited.
     #
-    # SIGINT is signalled once the node is up (50-150 ms): rclpy passes SIGINT on to Python, and the
-    # KeyboardInterrupt lands wherever the main thread is; in a node's first milliseconds (its
-    # constructor, rclpy.init) that left 1 segfault and 1 hang at exit in 40 processes of 100 SIGINTs
-    # each (rclpy's, not fixed here; SIGTERM, which rclpy keeps to itself: 0 in 30 x 100).
-    for signal_name, earliest, latest, runs in (("SIGTERM", 0.0, 0.04, 100), ("SIGINT", 0.05, 0.15, 30)):
-        done = subprocess.run([sys.executable, "-c", SIGNAL_AT_RANDOM_MOMENTS, signal_name, str(earliest), str(latest),
-                               str(runs)],
+    # SIGINT is signalled once the node spins: rclpy passes SIGINT on to Python, and the
+    # KeyboardInterrupt lands wherever the main thread is; in a node's first milliseconds (rclpy.init,
+    # its constructor) that left 1 segfault and 1 hang at exit in 40 processes of 100 SIGINTs each,
+    # and a segfault in CI's run at 50-150 ms after the start on a loaded machine (rclpy's, not fixed
+    # here; SIGTERM, which rclpy keeps to itself: 0 in 30 x 100).
+    for signal_name, moment, runs in (("SIGTERM", "from_start", 100), ("SIGINT", "once_up", 30)):
+        done = subprocess.run([sys.executable, "-c", SIGNAL_AT_RANDOM_MOMENTS, signal_name, moment, str(runs)],
                               capture_output=True, text=True, timeout=120)  # 3 s each here; a thread left behind hangs it
         assert done.returncode == 0, done.stdout + done.stderr
         assert "failures 0 " in done.stdout, done.stdout + done.stderr
