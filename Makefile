@@ -24,7 +24,10 @@ DYNAMICS_NOISE ?= 1e-3
 # simulator motion of training garments (Shirt, Trousers: seed 0; Dress, Skirt, Jumpsuit: the
 # dynamics data, seed 3; the evaluation's test garments are never used): collects the data
 # (resumable) and runs the random search.
+# Shirt 40 and Trousers 20 trajectories under the bending springs (about 1-3 min a trajectory per
+# worker: settling to rest and the spring forces; 120 and 60 on the limp cloth before 2026-12-17).
 XPBD_DATA := data/collect-s0
+XPBD_TRAJECTORIES ?= 40 20
 XPBD_TRIALS ?= 40
 
 # A CPU-sized perception model of one category (models in src/medor_perception/models, model cards
@@ -78,13 +81,13 @@ test: setup
 	$(PY) -m pytest
 
 dynamics-model: setup
-	$(VENV)/bin/medor-collect --out $(XPBD_DATA) --categories Shirt Trousers --trajectories 120 60 --length 5 --workers 2 --seed 0
+	$(VENV)/bin/medor-collect --out $(XPBD_DATA) --categories Shirt Trousers --trajectories $(XPBD_TRAJECTORIES) --length 5 --workers 2 --seed 0
 	$(VENV)/bin/medor-collect --out $(DYNAMICS_DATA) --categories Trousers Shirt Dress Skirt Jumpsuit --trajectories $(DYNAMICS_TRAJECTORIES) --length 5 --workers 2 --seed 3
 	$(VENV)/bin/medor-train-dynamics --data $(XPBD_DATA) $(DYNAMICS_DATA) --out $(DYNAMICS_RUN) --model cpu --epochs $(DYNAMICS_EPOCHS) --batches-per-epoch 400 --learning-rate 3e-4 --noise-std $(DYNAMICS_NOISE) --seed 0 --threads 1
 	mkdir -p models && cp $(DYNAMICS_RUN)/model.pt models/gnn_cpu.pt && cp $(DYNAMICS_RUN)/metrics.json models/gnn_cpu_metrics.json && cp $(DYNAMICS_RUN)/loss.png models/gnn_cpu_loss.png
 
 xpbd-calibration: setup
-	$(VENV)/bin/medor-collect --out $(XPBD_DATA) --categories Shirt Trousers --trajectories 120 60 --length 5 --workers 2 --seed 0
+	$(VENV)/bin/medor-collect --out $(XPBD_DATA) --categories Shirt Trousers --trajectories $(XPBD_TRAJECTORIES) --length 5 --workers 2 --seed 0
 	$(VENV)/bin/medor-calibrate-xpbd --data $(XPBD_DATA) --trials $(XPBD_TRIALS) --train-actions 60 --out src/medor_dynamics/config/xpbd_calibrated.yaml
 	$(VENV)/bin/medor-collect --out $(DYNAMICS_DATA) --categories Trousers Shirt Dress Skirt Jumpsuit --trajectories $(DYNAMICS_TRAJECTORIES) --length 5 --workers 2 --seed 3
 	$(VENV)/bin/medor-calibrate-xpbd --data $(DYNAMICS_DATA) --categories Dress Skirt Jumpsuit --trials $(XPBD_TRIALS) --train-actions 60 --update --out src/medor_dynamics/config/xpbd_calibrated.yaml

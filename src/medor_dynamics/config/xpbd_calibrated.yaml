@@ -7,29 +7,6 @@ train_actions: 60
 min_gain: 0.05
 seed: 0
 categories:
-  Shirt:
-    params:
-      friction: 0.1999403632287005
-      damping: 0.9604302149770005
-      bend_compliance: 0.020260047752795666
-      relaxation: 1.893245866769917
-      iterations: 5
-    kept_defaults: false
-    best_trial_params:
-      friction: 0.1999403632287005
-      damping: 0.9604302149770005
-      bend_compliance: 0.020260047752795666
-      relaxation: 1.893245866769917
-      iterations: 5
-    held_out_error_mm: 33.8
-    defaults_held_out_error_mm: 41.2
-    no_motion_held_out_mm: 82.4
-    held_out_actions: 60
-    train_error_mm: 35.8
-    defaults_train_error_mm: 43.1
-    search_s: 648.8
-    data:
-    - data/collect-s0
   Trousers:
     params:
       friction: 0.3
@@ -128,3 +105,28 @@ categories:
     train_error_mm: 39.0
     defaults_train_error_mm: 41.7
     search_s: 842.6
+  Shirt:
+    data:
+    - data/collect-s0
+    trials: 40
+    train_actions: 60
+    params:
+      friction: 0.3
+      damping: 0.95
+      bend_compliance: 0.002
+      relaxation: 1.6
+      iterations: 5
+    kept_defaults: true
+    best_trial_params:
+      friction: 0.01096511512142948
+      damping: 0.8790397417156363
+      bend_compliance: 0.02080850040160411
+      relaxation: 1.6229002145015796
+      iterations: 5
+    held_out_error_mm: 41.3
+    defaults_held_out_error_mm: 40.6
+    no_motion_held_out_mm: 86.3
+    held_out_actions: 20
+    train_error_mm: 32.3
+    defaults_train_error_mm: 42.8
+    search_s: 2413.9
