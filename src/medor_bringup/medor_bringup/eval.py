@@ -423,10 +423,10 @@ def main(argv: list[str] | None = None) -> int:
                             dynamics_params=parse_node_params(args.dynamics_param, parser, "--dynamics-param"),
                             perception_params=parse_node_params(args.perception_param, parser, "--perception-param"),
                             planner_params=parse_node_params(args.planner_param, parser, "--planner-param"))
+    from rclpy.executors import ExternalShutdownException  # SIGTERM's end of a spin (SIGINT: KeyboardInterrupt)
+
     if args.worker_spec is not None:
         spec = json.loads(args.worker_spec.read_text())
-        from rclpy.executors import ExternalShutdownException
-
         try:
             run_worker(args.out, [Episode(**e) for e in spec["episodes"]], replace(settings, **spec["settings"]),
                        progress=False)
@@ -449,8 +449,6 @@ def main(argv: list[str] | None = None) -> int:
             if e.key not in done and (e.category, e.task, e.method) not in missing]
     print(f"medor-eval: {len(todo)} episodes to run ({len(done)} done before) with {args.workers} worker(s)",
           flush=True)
-    from rclpy.executors import ExternalShutdownException
-
     try:
         if args.workers <= 1:
             os.environ["ROS_DOMAIN_ID"] = str(claim_domain(preferred_domain()))  # the nodes inherit it

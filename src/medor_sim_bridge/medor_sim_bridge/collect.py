@@ -46,9 +46,10 @@ from medor_core.raycast import render
 from medor_sim_bridge.episodes import ClothOutOfViewError, EpisodeParams, random_initial_state, random_pick
 from medor_sim_bridge.garments import DEFAULT_RESOLUTION_M, downsample, make_garment
 from medor_sim_bridge.world import (
+    BENDING_STIFFNESS_OF_OLDER_FILES,
+    DEFAULT_BENDING_STIFFNESS,
     PrimitiveParams,
     SimulationDivergedError,
-    DEFAULT_BENDING_STIFFNESS,
     WorldConfig,
     make_world,
 )
@@ -177,7 +178,7 @@ def update_manifest(directory: Path, config: CollectConfig) -> dict:
 
 #: Fields added after collections were made, and what a manifest without them was made with: no
 #: bending springs; initial states recentred after a fixed settling, not settled to rest (None).
-FIELDS_OF_OLDER_MANIFESTS = {"bending_stiffness": 0.0, "rest_speed": None}
+FIELDS_OF_OLDER_MANIFESTS = {"bending_stiffness": BENDING_STIFFNESS_OF_OLDER_FILES, "rest_speed": None}
 
 
 def check_resumable(directory: Path, config: CollectConfig) -> None:

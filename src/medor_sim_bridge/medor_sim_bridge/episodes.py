@@ -42,7 +42,7 @@ from medor_core.corners import harris_corner_pixels
 from medor_core.metrics import projected_area
 from medor_core.raycast import render
 from medor_sim_bridge.garments import DEFAULT_RESOLUTION_M, Garment, make_garment
-from medor_sim_bridge.world import ClothWorld, NothingToGrabError, PrimitiveParams
+from medor_sim_bridge.world import BENDING_STIFFNESS_OF_OLDER_FILES, ClothWorld, NothingToGrabError, PrimitiveParams
 
 
 class ClothOutOfViewError(RuntimeError):
@@ -212,7 +212,7 @@ class TestState:
     coverage_0: float
     coverage_max: float
     goals: np.ndarray
-    bending_stiffness: float = 0.0  # MuJoCo bending springs of the world that made it, N/m (files without: 0)
+    bending_stiffness: float = BENDING_STIFFNESS_OF_OLDER_FILES  # MuJoCo bending springs of the world that made it, N/m
 
     def garment(self) -> Garment:
         return make_garment(self.category, self.garment_seed, self.resolution)
@@ -294,7 +294,7 @@ def load_test_states(path: str | Path) -> list[TestState]:
     with np.load(path) as data:
         meta = json.loads(str(data["meta"]))
         return [TestState(m["category"], m["garment_seed"], m["resolution"], data[f"positions_{i}"],
-                          m["coverage_0"], m["coverage_max"], data[f"goals_{i}"], m.get("bending_stiffness", 0.0))
+                          m["coverage_0"], m["coverage_max"], data[f"goals_{i}"], m.get("bending_stiffness", BENDING_STIFFNESS_OF_OLDER_FILES))
                 for i, m in enumerate(meta)]
 
 

@@ -65,6 +65,7 @@ from medor_sim_bridge.episodes import (
 from medor_sim_bridge.garments import DEFAULT_RESOLUTION_M, Garment, PlanningMesh, downsample, make_garment
 from medor_sim_bridge.world import (
     BACKENDS,
+    BENDING_STIFFNESS_OF_OLDER_FILES,
     DEFAULT_BACKEND,
     DEFAULT_BENDING_STIFFNESS,
     NothingToGrabError,
@@ -216,7 +217,7 @@ class SimSession:
                 raise ValueError(f"field 'format' is {meta.get('format')!r}, expected {_STATE_FORMAT}")
             garment = make_garment(meta["category"], int(meta["seed"]), float(meta["resolution"]))
             episode = EpisodeRequest(**meta["episode"])
-            saved_under = float(meta.get("bending_stiffness", 0.0))  # files from before the springs: none
+            saved_under = float(meta.get("bending_stiffness", BENDING_STIFFNESS_OF_OLDER_FILES))
             if saved_under != self.world.bending_stiffness:
                 raise ValueError(f"field 'bending_stiffness' is {saved_under:g} there, this simulator has "
                                  f"{self.world.bending_stiffness:g} (the saved cloth would not be at rest in it)")

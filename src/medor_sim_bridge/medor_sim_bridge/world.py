@@ -75,6 +75,9 @@ class DivergenceLimits:
 
 #: MuJoCo bending springs of the default physics, N/m (``MujocoParams.bending_stiffness``).
 DEFAULT_BENDING_STIFFNESS = 1.0
+#: What saved states, episodes and collections that record no bending springs were made with: files
+#: written before the springs existed, on the limp cloth.
+BENDING_STIFFNESS_OF_OLDER_FILES = 0.0
 
 
 @dataclass(frozen=True)
