@@ -205,3 +205,26 @@ def test_a_restarted_sim_node_resumes_its_episode_from_the_state_file(harness, t
     finally:
         output = stop_process(second)
     assert "resumed Skirt seed 3" in output
+
+
+def test_sigint_during_simulated_rollouts_stops_the_node_without_running_the_remaining_candidates(harness):
+    from medor_msgs.srv import PredictRollouts
+
+    from medor_core import codecs, topics
+    from medor_core.types import RolloutRequest
+
+    # 40 candidates of 1 000 control steps each: minutes of simulation, were they all run before exiting
+    process = start_sim(["move_steps:=1000"])
+    try:
+        client = harness.node.create_client(PredictRollouts, topics.SIM_ROLLOUTS_SERVICE)
+        assert spin_until(harness.executor, lambda: client.service_is_ready() and harness.meshes, 60.0)
+        mesh = harness.mesh()
+        pick = edge_vertex(mesh)
+        request = RolloutRequest(mesh=mesh, picks=np.repeat(pick[None], 40, 0),
+                                 places=np.repeat((pick + [-0.05, 0.0, 0.02])[None], 40, 0))
+        future = client.call_async(codecs.rollout_request_to_msg(request))
+        spin_until(harness.executor, future.done, 3.0)  # the first candidate is under way
+        assert not future.done()
+    finally:
+        output = stop_process(process, grace_s=20.0)
+    assert process.returncode == 0, output  # not killed after the grace period

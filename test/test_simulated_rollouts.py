@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -23,6 +21,7 @@ from medor_sim_bridge.simulated_rollouts import (
     NOOP,
     SIMULATED,
     UNDONE,
+    RolloutsStopped,
     SimulatedRollouts,
     simulated_rollouts_from_session,
 )
@@ -191,23 +190,31 @@ def test_a_mesh_other_than_the_planning_mesh_is_refused(session, rollouts):
             session, *actions(session, 1)))
 
 
-def test_three_candidates_take_about_three_times_one(session, rollouts):
+def test_the_same_candidate_three_times_is_simulated_three_times_alike(session, rollouts):
+    # each candidate runs in a freshly loaded world (per-candidate cost: bench/bench_sim.py)
     picks, places = actions(session, 1)
-    one, three = request_for(session, picks, places), request_for(session, picks.repeat(3, 0), places.repeat(3, 0))
-    garment, positions, registration = state(session)
-
-    def best(request):
-        times = []
-        for _ in range(2):
-            start = time.perf_counter()
-            result = rollouts(garment, positions, registration, request)
-            times.append(time.perf_counter() - start)
-        return min(times), result
-
-    t1, _ = best(one)
-    t3, result = best(three)
-    print(f"\nper candidate: {t1:.4f} s (K = 1), {t3 / 3:.4f} s (K = 3); loads {rollouts.last_stats.load_s / 3:.4f} s")
-    assert 1.5 < t3 / t1 < 6.0
+    result = rollouts(*state(session), request_for(session, picks.repeat(3, 0), places.repeat(3, 0)))
+    assert rollouts.last_stats.status == (SIMULATED,) * 3
+    assert (rollouts.last_stats.candidate_s > 0).all() and rollouts.last_stats.load_s > 0
     assert result.compute_time_s >= rollouts.last_stats.candidate_s.sum()
-    # the same action from the same state gives the same outcome every time
+    np.testing.assert_array_equal(result.final_positions[0], result.final_positions[1])
     np.testing.assert_array_equal(result.final_positions[0], result.final_positions[2])
+
+
+def test_should_stop_ends_the_call_within_a_control_step(session, rollouts):
+    picks, places = actions(session, 3)
+    request = request_for(session, picks, places)
+    steps = []
+
+    def after_a_candidate_and_three_steps() -> bool:
+        steps.append(None)  # asked before each candidate and after each control step
+        return len(steps) > 1 + PRIMITIVE.move_steps + PRIMITIVE.settle_steps + 1 + 3
+
+    with pytest.raises(RolloutsStopped, match="after 1 of 3"):
+        rollouts(*state(session), request, should_stop=after_a_candidate_and_three_steps)
+    assert len(steps) == 1 + PRIMITIVE.move_steps + PRIMITIVE.settle_steps + 1 + 4
+    # the world is free again, and a call without should_stop runs all
+    simulated_rollouts_from_session(session, request, rollouts)
+    assert rollouts.last_stats.status == (SIMULATED,) * 3
+    with pytest.raises(RolloutsStopped, match="after 0 of 3"):
+        simulated_rollouts_from_session(session, request, rollouts, should_stop=lambda: True)

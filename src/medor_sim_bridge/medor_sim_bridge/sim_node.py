@@ -60,7 +60,7 @@ from medor_core.types import (
 from medor_core.worker import Worker, await_job
 from medor_core.workspace import CAMERA_OPTICAL_FRAME
 from medor_sim_bridge.sim_session import SimConfig, SimSession
-from medor_sim_bridge.simulated_rollouts import SimulatedRollouts, simulated_rollouts_from_session
+from medor_sim_bridge.simulated_rollouts import RolloutsStopped, SimulatedRollouts, simulated_rollouts_from_session
 from medor_sim_bridge.world import BACKENDS, PrimitiveParams
 
 #: The largest request /sim/predict_rollouts takes: each candidate is a full simulated pick-and-place.
@@ -248,7 +248,9 @@ class SimNode(Node):
             return codecs.rollout_error_to_response(str(error), response)
         try:
             result = await await_job(self.executor, self.worker, simulated_rollouts_from_session, self.session,
-                                     rollout_request, self.simulated)
+                                     rollout_request, self.simulated, True, self.worker.stopping.is_set)
+        except RolloutsStopped:
+            result = None
         except Exception as error:  # noqa: BLE001 - the service must answer and survive
             return codecs.rollout_error_to_response(f"{type(error).__name__}: {error}", response)
         if result is None:

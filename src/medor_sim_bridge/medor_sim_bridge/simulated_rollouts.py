@@ -14,7 +14,9 @@ are read as ``sim_positions[registration]``. A pick that misses the cloth
 (``NothingToGrabError``), a diverged simulation (``SimulationDivergedError``), a goal the executor
 would refuse (``refused``) and an outcome it would undo (``keep`` false, e.g. out of view) all
 give the unchanged positions, as executing them would; a no-op (place == pick) is not simulated.
-What happened to each candidate is in ``last_stats``.
+What happened to each candidate is in ``last_stats``. ``should_stop()``, asked before each candidate
+and after each control step, ends the call with ``RolloutsStopped`` (a node shutting down does not
+wait for the remaining candidates: 20 Shirt candidates take about a minute).
 
 Reload, not ``set_positions``: MuJoCo keeps solver warm starts (``qacc_warmstart``), the clock and
 the picker's state in its ``MjData``; ``set_positions`` only resets the cloth's qpos and qvel, so
@@ -77,6 +79,10 @@ class RolloutStats:
         return self.count(SIMULATED) + self.count(DIVERGED) + self.count(UNDONE)
 
 
+class RolloutsStopped(Exception):
+    """``should_stop()`` said so: the call ended before its last candidate."""
+
+
 class SimulatedRollouts:
     """Oracle dynamics in a world of its own. Calls are serialised (one world). ``close()`` frees it."""
 
@@ -97,7 +103,8 @@ class SimulatedRollouts:
         self.close()
 
     def __call__(self, garment: Garment, positions: np.ndarray, registration: np.ndarray, request: RolloutRequest,
-                 refused: np.ndarray | None = None, keep=None) -> RolloutResult:
+                 refused: np.ndarray | None = None, keep=None,
+                 should_stop: Callable[[], bool] | None = None) -> RolloutResult:
         """Final planning-mesh positions of every candidate of ``request``.
 
         positions: (V, 3) the current sim-mesh state; registration: (M,) sim-vertex index of each
@@ -105,7 +112,9 @@ class SimulatedRollouts:
         the executor would get them (the nearest cloth vertex within reach is grabbed);
         ``pick_vertices`` and the model step counts of the request are not used.
         ``refused`` (K,) bool (optional): candidates the executor would refuse; they are not run.
-        ``keep(final_sim_positions (V, 3)) -> bool`` (optional): an outcome it rejects is undone."""
+        ``keep(final_sim_positions (V, 3)) -> bool`` (optional): an outcome it rejects is undone.
+        ``should_stop() -> bool`` (optional): when true before a candidate or after a control step,
+        raises ``RolloutsStopped``."""
         start = time.perf_counter()
         positions = np.asarray(positions, np.float64)
         registration = np.asarray(registration, np.int64)
@@ -124,8 +133,14 @@ class SimulatedRollouts:
             raise InvalidDataError(f"refused: expected shape {(k,)}, got {refused.shape}")
         final = np.repeat(unchanged[None], k, axis=0)
         status, candidate_s, load_s = [], np.zeros(k), 0.0
+
+        def check(*_step) -> None:
+            if should_stop is not None and should_stop():
+                raise RolloutsStopped(f"stopped after {len(status)} of {k} candidates")
+
         with self._lock:
             for i in range(k):
+                check()
                 t0 = time.perf_counter()
                 pick, place = request.picks[i], request.places[i]
                 if np.array_equal(pick, place):
@@ -136,7 +151,8 @@ class SimulatedRollouts:
                     self.world.load(garment, positions)
                     load_s += time.perf_counter() - t0
                     try:
-                        self.world.pick_and_place(pick, place, self.params)
+                        self.world.pick_and_place(pick, place, self.params,
+                                                  on_step=check if should_stop is not None else None)
                     except NothingToGrabError:
                         status.append(MISSED)
                     except SimulationDivergedError:
@@ -168,14 +184,16 @@ def executor_mirror(session, request: RolloutRequest) -> tuple[np.ndarray, Calla
 
 
 def simulated_rollouts_from_session(session, request: RolloutRequest, rollouts: SimulatedRollouts | None = None,
-                                    mirror_execute: bool = True) -> RolloutResult:
+                                    mirror_execute: bool = True,
+                                    should_stop: Callable[[], bool] | None = None) -> RolloutResult:
     """Oracle rollouts from a ``SimSession``'s current state (garment, sim positions, registration,
     read under its lock; the simulation runs after releasing it).
 
     ``rollouts``: a ``SimulatedRollouts`` to reuse (its world config and primitive are then the
     caller's choice); None makes one with the session's backend and primitive and closes it after.
     ``mirror_execute``: treat the candidates ``SimSession.execute`` would refuse (invalid goals) or
-    undo (out of view) as leaving the cloth unchanged, as executing them would."""
+    undo (out of view) as leaving the cloth unchanged, as executing them would.
+    ``should_stop``: see ``SimulatedRollouts.__call__`` (raises ``RolloutsStopped``)."""
     with session.lock:
         if session.garment is None:
             raise InvalidDataError("no episode: the session has no garment (reset it first)")
@@ -187,11 +205,12 @@ def simulated_rollouts_from_session(session, request: RolloutRequest, rollouts: 
     if owned:
         rollouts = SimulatedRollouts(session.config.world_config(), session.config.primitive)
     try:
-        return rollouts(garment, positions, registration, request, refused=refused, keep=keep)
+        return rollouts(garment, positions, registration, request, refused=refused, keep=keep,
+                        should_stop=should_stop)
     finally:
         if owned:
             rollouts.close()
 
 
-__all__ = ["DIVERGED", "INVALID", "MISSED", "NOOP", "SIMULATED", "UNDONE", "RolloutStats", "SimulatedRollouts",
-           "executor_mirror", "simulated_rollouts_from_session"]
+__all__ = ["DIVERGED", "INVALID", "MISSED", "NOOP", "SIMULATED", "UNDONE", "RolloutStats", "RolloutsStopped",
+           "SimulatedRollouts", "executor_mirror", "simulated_rollouts_from_session"]
