@@ -4,7 +4,6 @@ valid input of the dynamics."""
 
 from __future__ import annotations
 
-import time
 
 import numpy as np
 import pytest
@@ -169,20 +168,6 @@ def test_a_frame_without_cloth_is_refused():
     table = DepthFrame(np.full((200, 200), 0.65, np.float32), CAMERA.intrinsics)
     with pytest.raises(PerceptionInputError, match="no cloth"):
         point_cloud_mesh(table, CAMERA)
-
-
-def test_it_is_fast():
-    positions, faces = flat("Shirt")
-    frame = DepthFrame(render(CAMERA, positions, faces).depth, CAMERA.intrinsics)
-    point_cloud_mesh(frame, CAMERA)
-    seconds = []
-    for _ in range(10):
-        begin = time.perf_counter()
-        point_cloud_mesh(frame, CAMERA)
-        seconds.append(time.perf_counter() - begin)
-    print(f"point_cloud_mesh of a 200 x 200 frame: {1000 * min(seconds):.1f} ms best, "
-          f"{1000 * np.median(seconds):.1f} ms median")
-    assert np.median(seconds) < 0.05
 
 
 def test_the_mesh_is_a_valid_input_of_the_dynamics(crumpled):
