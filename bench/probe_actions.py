@@ -6,7 +6,17 @@ simulator from that state (``SimulatedRollouts``: a freshly loaded world per can
 executor's refusals and undos mirrored) and scored with the evaluation's coverage (projected area of
 the dense sim mesh) as NI = (C_1 - C_0) / (C_max - C_0). Per variant it prints the mean NI, the
 share of actions that raise coverage, the best NI and the mean of the best 5: the best of K is what
-one greedy step of a planner with a perfect model and K candidates gets. ``--mujoco NAME=VALUE``
+one greedy step of a planner with a perfect model and K candidates gets. Each candidate's simulated
+outcome is also scored with the planner's flattening rewards on the planning mesh (``discs``,
+``area``): the NI of the candidate each reward picks, beside the best NI, is what the reward itself
+costs a planner with a perfect model, and Spearman's rho says how well it ranks the real outcomes.
+With ``--xpbd PARAMS_FILE`` the same candidates are also rolled forward by XPBD (dynamics_node's
+model, that parameter file; ``""`` for the defaults) and scored with each reward the same way: the
+NI of the candidate XPBD + reward would pick is one greedy step of the Oracle row;
+``--xpbd-param NAME=VALUE`` overrides ``XpbdParams`` fields of it (all categories), and the line
+"XPBD no-op drift" gives the mean and largest vertex motion XPBD predicts for a no-op (the start
+states are at rest in the simulator, so any drift is the model's own).
+``--mujoco NAME=VALUE``
 overrides ``MujocoParams`` fields for the candidates (not for the saved start states), so
 simulator changes are compared on the same starts and the same candidates; with ``--regenerate``
 the test states themselves (start poses and C_max) are made again by the test-state protocol under
@@ -15,7 +25,7 @@ rest in these.
 
 Usage: .venv/bin/python bench/probe_actions.py --states runs/table/test_states/shirt-flattening.npz
 [--indices 0 1 2] [--candidates 40] [--pick-strategies bbox corners] [--mujoco friction=1.2]
-[--regenerate] [--json out.json]
+[--regenerate] [--xpbd xpbd_calibrated.yaml [--xpbd-param bend_compliance=1e-4]] [--json out.json]
 """
 
 from __future__ import annotations
@@ -27,11 +37,13 @@ import tempfile
 import time
 
 import numpy as np
+from scipy.stats import spearmanr
 from tqdm import tqdm
 
 from medor_core.metrics import normalized_improvement_flattening, projected_area
 from medor_core.camera import PinholeCamera
 from medor_core.types import EpisodeRequest, RolloutRequest
+from medor_planner.planner import FLATTENING_REWARDS, PlannerConfig, score
 from medor_planner.sampler import PICK_STRATEGIES, SamplerConfig, sample_actions
 from medor_sim_bridge.episodes import TestStateSpec, generate_test_state, load_test_states, save_test_states
 from medor_sim_bridge.sim_session import SimConfig, SimSession
@@ -46,9 +58,35 @@ def parse_overrides(items: list[str]) -> dict:
         raise SystemExit(f"--mujoco {error}") from None
 
 
+def override_xpbd(model, items: list[str]):
+    """``model`` (an XpbdModel or per-category CategoryModels) with ``NAME=VALUE`` XpbdParams overrides."""
+    from medor_dynamics.predictor import CategoryModels
+    from medor_dynamics.xpbd import XpbdModel
+
+    def changed(xpbd: XpbdModel) -> XpbdModel:
+        params = xpbd.params
+        overrides = {}
+        for item in items:
+            name, _, value = item.partition("=")
+            if not hasattr(params, name):
+                raise SystemExit(f"--xpbd-param {item!r}: {name!r} is not an XpbdParams field")
+            overrides[name] = type(getattr(params, name))(value)
+        return XpbdModel(dataclasses.replace(params, **overrides))
+
+    if isinstance(model, CategoryModels):
+        return CategoryModels(changed(model.default), {c: changed(m) for c, m in model.by_category.items()})
+    return changed(model)
+
+
 def probe_state(session: SimSession, rollouts: SimulatedRollouts, index: int, coverage_max: float,
-                sampler: SamplerConfig, rng: np.random.Generator) -> np.ndarray:
-    """(K,) NI of K sampled actions from test state ``index``."""
+                sampler: SamplerConfig, rng: np.random.Generator,
+                predictor=None, disc_radii: tuple[float, ...] = (),
+                drift: list | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """(K,) NI of K sampled actions from test state ``index``, and per flattening reward (K,) the
+    planner's reward of each simulated outcome on the planning mesh (keys ``discs``, ``area``) and,
+    with a ``predictor`` (a dynamics_node model), of each predicted outcome (``xpbd/discs``, ...);
+    ``disc_radii`` add the discs reward at other radii (``discs@0.015``); ``drift``, when given, gets
+    the (N,) distances XPBD moves the planning vertices in a no-op (a 1 mm lift of vertex 0)."""
     reset = session.reset(EpisodeRequest(initial_state_mode="test_set", test_state_index=index))
     if not reset.success:
         raise SystemExit(f"probe_actions: state {index}: {reset.message}")
@@ -62,8 +100,24 @@ def probe_state(session: SimSession, rollouts: SimulatedRollouts, index: int, co
     result = rollouts(session.garment, full.positions, np.arange(full.num_vertices), request, refused=refused,
                       keep=keep)
     coverage_0 = projected_area(full.positions, full.faces)
-    return np.array([normalized_improvement_flattening(projected_area(final, full.faces), coverage_0, coverage_max)
-                     for final in result.final_positions])
+    ni = np.array([normalized_improvement_flattening(projected_area(final, full.faces), coverage_0, coverage_max)
+                   for final in result.final_positions])
+    planning = observation.cloth
+    planning_finals = result.final_positions[:, session.planning.registration]
+    configs = {name: PlannerConfig(flattening_reward=name) for name in FLATTENING_REWARDS}
+    configs.update({f"discs@{radius:g}": PlannerConfig(coverage_radius=radius) for radius in disc_radii})
+    outcomes = {"": planning_finals}
+    if predictor is not None:
+        outcomes["xpbd/"] = predictor(RolloutRequest(mesh=planning, picks=candidates.picks, places=candidates.places,
+                                                     pick_vertices=candidates.pick_vertices)).final_positions
+        if drift is not None:
+            still = planning.positions[:1].astype(np.float64)
+            noop = predictor(RolloutRequest(mesh=planning, picks=still, places=still + [0.0, 0.0, 0.001],
+                                            pick_vertices=[0])).final_positions[0]
+            drift.append(np.linalg.norm(noop - planning.positions, axis=1))
+    rewards = {prefix + name: score(finals, "flattening", planning, config)
+               for prefix, finals in outcomes.items() for name, config in configs.items()}
+    return ni, rewards
 
 
 def main() -> None:
@@ -75,6 +129,12 @@ def main() -> None:
     parser.add_argument("--distance", type=float, nargs=2, default=SamplerConfig.distance_range, metavar=("MIN", "MAX"))
     parser.add_argument("--mujoco", nargs="*", default=[], metavar="NAME=VALUE")
     parser.add_argument("--regenerate", action="store_true", help="make the test states again under the overrides")
+    parser.add_argument("--xpbd", metavar="PARAMS_FILE", help="also score XPBD's predictions of the candidates "
+                        "(dynamics_node's xpbd_params_file; \"\" for the defaults)")
+    parser.add_argument("--xpbd-param", nargs="*", default=[], metavar="NAME=VALUE",
+                        help="XpbdParams overrides of --xpbd's model, every category")
+    parser.add_argument("--disc-radii", type=float, nargs="*", default=[],
+                        help="also score with the discs reward at these radii, m (the planner's: 0.01)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", help="write every candidate's NI here")
     args = parser.parse_args()
@@ -99,7 +159,18 @@ def main() -> None:
     session = SimSession(SimConfig(category=states[0].category, test_state_file=state_file,
                                    bending_stiffness=states[args.indices[0]].bending_stiffness))
     rollouts = SimulatedRollouts(world_config, session.config.primitive)
-    results = {}
+    predictor = None
+    if args.xpbd is not None:
+        import torch
+
+        from medor_dynamics.predictor import RolloutPredictor, make_model
+
+        torch.set_num_threads(1)
+        model = make_model("xpbd", xpbd_params_file=args.xpbd)
+        if args.xpbd_param:
+            model = override_xpbd(model, args.xpbd_param)
+        predictor = RolloutPredictor(model)
+    results, rewards, drift = {}, {}, []
     start = time.perf_counter()
     with tqdm(total=len(args.pick_strategies) * len(args.indices), desc="states", unit="state") as bar:
         for strategy in args.pick_strategies:
@@ -107,8 +178,9 @@ def main() -> None:
                                     distance_range=tuple(args.distance))
             for index in args.indices:
                 rng = np.random.default_rng([args.seed, index])
-                results[(strategy, index)] = probe_state(session, rollouts, index, states[index].coverage_max,
-                                                         sampler, rng)
+                results[(strategy, index)], rewards[(strategy, index)] = probe_state(session, rollouts, index, states[index].coverage_max,
+                                                         sampler, rng, predictor, tuple(args.disc_radii),
+                                                                                         drift)
                 bar.update()
     session.close()
     rollouts.close()
@@ -117,17 +189,29 @@ def main() -> None:
           f"distance {args.distance}; {time.perf_counter() - start:.0f} s")
     print("start states: " + ", ".join(f"{i}: C_0/C_max {states[i].coverage_0 / states[i].coverage_max:.3f} "
                                        f"(C_max {states[i].coverage_max * 1e4:.0f} cm^2)" for i in args.indices))
-    print("| pick | mean NI | improves | best NI | best-5 mean |")
-    print("|---|---|---|---|---|")
+    if drift:
+        print(f"XPBD no-op drift: mean {1000 * np.mean(np.concatenate(drift)):.1f} mm a vertex, largest "
+              f"{1000 * max(d.max() for d in drift):.0f} mm" + (f" ({' '.join(args.xpbd_param)})" if args.xpbd_param else ""))
+    names = list(rewards[(args.pick_strategies[0], args.indices[0])])
+    print("| pick | mean NI | improves | best NI | best-5 mean | "
+          + " | ".join(f"NI of {n}'s pick (rho)" for n in names) + " |")
+    print("|---|---|---|---|---|" + "---|" * len(names))
     for strategy in args.pick_strategies:
         ni = [results[(strategy, i)] for i in args.indices]
         best = [np.max(x) for x in ni]
         top5 = [np.sort(x)[-5:].mean() for x in ni]
+        chosen = {n: np.mean([results[(strategy, i)][np.argmax(rewards[(strategy, i)][n])] for i in args.indices])
+                  for n in names}
+        rho = {n: np.mean([spearmanr(rewards[(strategy, i)][n], results[(strategy, i)]).statistic for i in args.indices])
+               for n in names}
         print(f"| {strategy} | {np.mean(np.concatenate(ni)):+.3f} | {np.mean(np.concatenate(ni) > 0.01):.0%} | "
-              f"{np.mean(best):+.3f} | {np.mean(top5):+.3f} |")
+              f"{np.mean(best):+.3f} | {np.mean(top5):+.3f} | "
+              + " | ".join(f"{chosen[n]:+.3f} ({rho[n]:.2f})" for n in names) + " |")
     if args.json:
         with open(args.json, "w") as out:
-            json.dump({"args": vars(args), "ni": {f"{s}/{i}": v.tolist() for (s, i), v in results.items()}}, out)
+            json.dump({"args": vars(args), "ni": {f"{s}/{i}": v.tolist() for (s, i), v in results.items()},
+                       "rewards": {f"{s}/{i}": {n: r.tolist() for n, r in v.items()} for (s, i), v in rewards.items()}},
+                      out)
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ planner_node:
     mesh_topic: /medor/mesh      # /sim/cloth_state: oracle perception (ground-truth mesh)
     task: flattening             # flattening | canonicalization
     flattening_reward: discs     # discs (paper) | area (the predicted mesh's projected triangles)
+    coverage_radius: 0.01        # discs: m per vertex (paper)
     num_candidates: 500          # paper: 500 + a no-op (may change at run time)
     seed: 0
     include_noop: true           # the paper adds a no-op; the Random baseline does not

@@ -23,6 +23,9 @@ from medor_core.workspace import WORKSPACE_HALF_EXTENT_M
 from medor_planner.rewards import batched_coverage, batched_projected_area, canonicalization_reward
 from medor_planner.sampler import Candidates, SamplerConfig, sample_actions
 
+#: flattening rewards: "discs" (paper: each vertex a disc of coverage_radius), "area" (the area the
+#: predicted mesh's triangles cover, the evaluation's own metric)
+FLATTENING_REWARDS = ("discs", "area")
 GOAL_HEIGHT_M = 0.003  # pressed-flat goal vertices rest this high (half the cloth thickness)
 
 

@@ -59,10 +59,11 @@ from medor_core.types import (
     PickPlaceResult,
     RolloutResult,
 )
+from medor_core.metrics import COVERAGE_RADIUS_M
 from medor_core.worker import Worker
 from medor_planner import loop as events
 from medor_planner.loop import LoopConfig, MeshLimits, PlannerLoop
-from medor_planner.planner import Plan, PlannerConfig
+from medor_planner.planner import FLATTENING_REWARDS, Plan, PlannerConfig
 from medor_planner.sampler import PICK_STRATEGIES, SamplerConfig
 
 _LIMITS = MeshLimits()
@@ -73,7 +74,9 @@ PARAMETERS = [
                   read_only=False),
     ParameterSpec("seed", 0, "seed of the action sampler", low=0, high=2**32 - 1),
     ParameterSpec("flattening_reward", "discs", "flattening reward: discs (paper: a disc per vertex) or area (the "
-                  "area of the predicted mesh's triangles, the evaluation's metric)", choices=("discs", "area")),
+                  "area of the predicted mesh's triangles, the evaluation's metric)", choices=FLATTENING_REWARDS),
+    ParameterSpec("coverage_radius", COVERAGE_RADIUS_M, "discs reward: radius of each vertex's disc, m (paper: "
+                  "0.01)", low=0.001, high=0.05),
     ParameterSpec("include_noop", True, "add the no-op to the candidates (the paper does; Random does not)"),
     ParameterSpec("pick_strategy", SamplerConfig.pick_strategy, "picks: corners (Harris corners of the mesh's "
                   "silhouette 90% of the time, as the data collection) or bbox (reference code: uniform in the "
@@ -152,7 +155,8 @@ class PlannerNode(Node):
         planner = PlannerConfig(task=values["task"], sampler=SamplerConfig(num_candidates=values["num_candidates"],
                                                                            include_noop=values["include_noop"],
                                                                            pick_strategy=values["pick_strategy"]),
-                                flattening_reward=values["flattening_reward"])
+                                flattening_reward=values["flattening_reward"],
+                                coverage_radius=values["coverage_radius"])
         limits = MeshLimits(max_vertices=values["max_vertices"], max_abs_coordinate=values["max_abs_coordinate"])
         return LoopConfig(planner=planner, limits=limits, rollouts_timeout_s=values["rollouts_timeout_s"],
                           goal_timeout_s=values["goal_timeout_s"], retry_delay_s=values["retry_delay_s"],
