@@ -7,29 +7,6 @@ train_actions: 60
 min_gain: 0.05
 seed: 0
 categories:
-  Trousers:
-    params:
-      friction: 0.3
-      damping: 0.95
-      bend_compliance: 0.002
-      relaxation: 1.6
-      iterations: 5
-    kept_defaults: true
-    best_trial_params:
-      friction: 0.17979082662560666
-      damping: 0.9411507783373685
-      bend_compliance: 0.025506416535684844
-      relaxation: 1.8414835466696728
-      iterations: 8
-    held_out_error_mm: 40.3
-    defaults_held_out_error_mm: 40.7
-    no_motion_held_out_mm: 69.5
-    held_out_actions: 30
-    train_error_mm: 36.7
-    defaults_train_error_mm: 46.4
-    search_s: 850.8
-    data:
-    - data/collect-s0
   Dress:
     data:
     - data/collect-s3
@@ -130,3 +107,28 @@ categories:
     train_error_mm: 32.3
     defaults_train_error_mm: 42.8
     search_s: 2413.9
+  Trousers:
+    data:
+    - data/collect-s0
+    trials: 40
+    train_actions: 60
+    params:
+      friction: 0.3
+      damping: 0.95
+      bend_compliance: 0.002
+      relaxation: 1.6
+      iterations: 5
+    kept_defaults: true
+    best_trial_params:
+      friction: 0.17979082662560666
+      damping: 0.9411507783373685
+      bend_compliance: 0.025506416535684844
+      relaxation: 1.8414835466696728
+      iterations: 8
+    held_out_error_mm: 42.2
+    defaults_held_out_error_mm: 40.0
+    no_motion_held_out_mm: 67.7
+    held_out_actions: 10
+    train_error_mm: 32.0
+    defaults_train_error_mm: 44.5
+    search_s: 2154.7
