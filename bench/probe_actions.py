@@ -40,8 +40,9 @@ import numpy as np
 from scipy.stats import spearmanr
 from tqdm import tqdm
 
-from medor_core.metrics import normalized_improvement_flattening, projected_area
 from medor_core.camera import PinholeCamera
+from medor_core.metrics import normalized_improvement_flattening, projected_area
+from medor_core.overrides import field_overrides
 from medor_core.types import EpisodeRequest, RolloutRequest
 from medor_planner.planner import FLATTENING_REWARDS, PlannerConfig, score
 from medor_planner.sampler import PICK_STRATEGIES, SamplerConfig, sample_actions
@@ -64,14 +65,11 @@ def override_xpbd(model, items: list[str]):
     from medor_dynamics.xpbd import XpbdModel
 
     def changed(xpbd: XpbdModel) -> XpbdModel:
-        params = xpbd.params
-        overrides = {}
-        for item in items:
-            name, _, value = item.partition("=")
-            if not hasattr(params, name):
-                raise SystemExit(f"--xpbd-param {item!r}: {name!r} is not an XpbdParams field")
-            overrides[name] = type(getattr(params, name))(value)
-        return XpbdModel(dataclasses.replace(params, **overrides))
+        try:
+            overrides = field_overrides(xpbd.params, items)
+        except ValueError as error:
+            raise SystemExit(f"--xpbd-param {error}") from None
+        return XpbdModel(dataclasses.replace(xpbd.params, **overrides))
 
     if isinstance(model, CategoryModels):
         return CategoryModels(changed(model.default), {c: changed(m) for c, m in model.by_category.items()})
@@ -81,12 +79,13 @@ def override_xpbd(model, items: list[str]):
 def probe_state(session: SimSession, rollouts: SimulatedRollouts, index: int, coverage_max: float,
                 sampler: SamplerConfig, rng: np.random.Generator,
                 predictor=None, disc_radii: tuple[float, ...] = (),
-                drift: list | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+                measure_drift: bool = False) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray | None]:
     """(K,) NI of K sampled actions from test state ``index``, and per flattening reward (K,) the
     planner's reward of each simulated outcome on the planning mesh (keys ``discs``, ``area``) and,
     with a ``predictor`` (a dynamics_node model), of each predicted outcome (``xpbd/discs``, ...);
-    ``disc_radii`` add the discs reward at other radii (``discs@0.015``); ``drift``, when given, gets
-    the (N,) distances XPBD moves the planning vertices in a no-op (a 1 mm lift of vertex 0)."""
+    ``disc_radii`` add the discs reward at other radii (``discs@0.015``); with ``measure_drift`` (and
+    a ``predictor``), the (N,) distances it moves the planning vertices in a no-op (a 1 mm lift of
+    vertex 0), else None."""
     reset = session.reset(EpisodeRequest(initial_state_mode="test_set", test_state_index=index))
     if not reset.success:
         raise SystemExit(f"probe_actions: state {index}: {reset.message}")
@@ -106,18 +105,18 @@ def probe_state(session: SimSession, rollouts: SimulatedRollouts, index: int, co
     planning_finals = result.final_positions[:, session.planning.registration]
     configs = {name: PlannerConfig(flattening_reward=name) for name in FLATTENING_REWARDS}
     configs.update({f"discs@{radius:g}": PlannerConfig(coverage_radius=radius) for radius in disc_radii})
-    outcomes = {"": planning_finals}
+    outcomes, drift = {"": planning_finals}, None
     if predictor is not None:
         outcomes["xpbd/"] = predictor(RolloutRequest(mesh=planning, picks=candidates.picks, places=candidates.places,
                                                      pick_vertices=candidates.pick_vertices)).final_positions
-        if drift is not None:
+        if measure_drift:
             still = planning.positions[:1].astype(np.float64)
             noop = predictor(RolloutRequest(mesh=planning, picks=still, places=still + [0.0, 0.0, 0.001],
                                             pick_vertices=[0])).final_positions[0]
-            drift.append(np.linalg.norm(noop - planning.positions, axis=1))
+            drift = np.linalg.norm(noop - planning.positions, axis=1)
     rewards = {prefix + name: score(finals, "flattening", planning, config)
                for prefix, finals in outcomes.items() for name, config in configs.items()}
-    return ni, rewards
+    return ni, rewards, drift
 
 
 def main() -> None:
@@ -178,9 +177,13 @@ def main() -> None:
                                     distance_range=tuple(args.distance))
             for index in args.indices:
                 rng = np.random.default_rng([args.seed, index])
-                results[(strategy, index)], rewards[(strategy, index)] = probe_state(session, rollouts, index, states[index].coverage_max,
-                                                         sampler, rng, predictor, tuple(args.disc_radii),
-                                                                                         drift)
+                # the drift depends on the start state only: measured with the first strategy's candidates
+                ni, rewards[(strategy, index)], state_drift = probe_state(
+                    session, rollouts, index, states[index].coverage_max, sampler, rng, predictor,
+                    tuple(args.disc_radii), measure_drift=strategy == args.pick_strategies[0])
+                results[(strategy, index)] = ni
+                if state_drift is not None:
+                    drift.append(state_drift)
                 bar.update()
     session.close()
     rollouts.close()
@@ -190,8 +193,9 @@ def main() -> None:
     print("start states: " + ", ".join(f"{i}: C_0/C_max {states[i].coverage_0 / states[i].coverage_max:.3f} "
                                        f"(C_max {states[i].coverage_max * 1e4:.0f} cm^2)" for i in args.indices))
     if drift:
+        overridden = f" ({' '.join(args.xpbd_param)})" if args.xpbd_param else ""
         print(f"XPBD no-op drift: mean {1000 * np.mean(np.concatenate(drift)):.1f} mm a vertex, largest "
-              f"{1000 * max(d.max() for d in drift):.0f} mm" + (f" ({' '.join(args.xpbd_param)})" if args.xpbd_param else ""))
+              f"{1000 * max(d.max() for d in drift):.0f} mm{overridden}")
     names = list(rewards[(args.pick_strategies[0], args.indices[0])])
     print("| pick | mean NI | improves | best NI | best-5 mean | "
           + " | ".join(f"NI of {n}'s pick (rho)" for n in names) + " |")
@@ -202,8 +206,8 @@ def main() -> None:
         top5 = [np.sort(x)[-5:].mean() for x in ni]
         chosen = {n: np.mean([results[(strategy, i)][np.argmax(rewards[(strategy, i)][n])] for i in args.indices])
                   for n in names}
-        rho = {n: np.mean([spearmanr(rewards[(strategy, i)][n], results[(strategy, i)]).statistic for i in args.indices])
-               for n in names}
+        rho = {n: np.mean([spearmanr(rewards[(strategy, i)][n], results[(strategy, i)]).statistic
+                           for i in args.indices]) for n in names}
         print(f"| {strategy} | {np.mean(np.concatenate(ni)):+.3f} | {np.mean(np.concatenate(ni) > 0.01):.0%} | "
               f"{np.mean(best):+.3f} | {np.mean(top5):+.3f} | "
               + " | ".join(f"{chosen[n]:+.3f} ({rho[n]:.2f})" for n in names) + " |")

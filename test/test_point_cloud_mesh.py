@@ -4,7 +4,6 @@ valid input of the dynamics."""
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 import torch

@@ -37,6 +37,7 @@ from medor_core import codecs
 from medor_core.action_client import RaceFreeActionClient
 from medor_core.camera import CameraPairing
 from medor_core.heartbeat import PeerWatch
+from medor_core.metrics import COVERAGE_RADIUS_M
 from medor_core.node_main import run_node
 from medor_core.parameters import ParameterSpec, declare_parameters, refuse_unappliable_changes
 from medor_core.qos import EVENT_QOS, GOAL_SERVICE_QOS, LATCHED_STATE_QOS
@@ -59,7 +60,6 @@ from medor_core.types import (
     PickPlaceResult,
     RolloutResult,
 )
-from medor_core.metrics import COVERAGE_RADIUS_M
 from medor_core.worker import Worker
 from medor_planner import loop as events
 from medor_planner.loop import LoopConfig, MeshLimits, PlannerLoop

@@ -294,7 +294,8 @@ def load_test_states(path: str | Path) -> list[TestState]:
     with np.load(path) as data:
         meta = json.loads(str(data["meta"]))
         return [TestState(m["category"], m["garment_seed"], m["resolution"], data[f"positions_{i}"],
-                          m["coverage_0"], m["coverage_max"], data[f"goals_{i}"], m.get("bending_stiffness", BENDING_STIFFNESS_OF_OLDER_FILES))
+                          m["coverage_0"], m["coverage_max"], data[f"goals_{i}"],
+                          m.get("bending_stiffness", BENDING_STIFFNESS_OF_OLDER_FILES))
                 for i, m in enumerate(meta)]
 
 

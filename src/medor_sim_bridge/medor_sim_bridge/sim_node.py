@@ -19,6 +19,7 @@ Run: ``python -m medor_sim_bridge.sim_node --ros-args --params-file <share>/medo
 
 from __future__ import annotations
 
+import functools
 import sys
 import threading
 
@@ -247,8 +248,9 @@ class SimNode(Node):
         except InvalidDataError as error:
             return codecs.rollout_error_to_response(str(error), response)
         try:
-            result = await await_job(self.executor, self.worker, simulated_rollouts_from_session, self.session,
-                                     rollout_request, self.simulated, True, self.worker.stopping.is_set)
+            rollouts = functools.partial(simulated_rollouts_from_session, should_stop=self.worker.stopping.is_set)
+            result = await await_job(self.executor, self.worker, rollouts, self.session, rollout_request,
+                                     self.simulated)
         except RolloutsStopped:
             result = None
         except Exception as error:  # noqa: BLE001 - the service must answer and survive

@@ -31,12 +31,13 @@ from __future__ import annotations
 import abc
 import os
 import tempfile
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from medor_core.overrides import field_overrides
 from medor_core.topology import edge_lengths, hinges, unique_edges
 from medor_sim_bridge.garments import Garment
 
@@ -106,16 +107,7 @@ class MujocoParams:
 def mujoco_overrides(items: list[str]) -> dict:
     """``NAME=VALUE`` strings as ``MujocoParams`` field overrides (tuples as comma-separated values),
     for ``dataclasses.replace``; ValueError names an unknown field."""
-    defaults = MujocoParams()
-    names = [f.name for f in fields(MujocoParams)]
-    overrides = {}
-    for item in items:
-        name, _, value = item.partition("=")
-        if name not in names:
-            raise ValueError(f"{item!r}: {name!r} is not a MujocoParams field ({', '.join(names)})")
-        default = getattr(defaults, name)
-        overrides[name] = tuple(float(v) for v in value.split(",")) if isinstance(default, tuple) else type(default)(value)
-    return overrides
+    return field_overrides(MujocoParams(), items)
 
 
 @dataclass(frozen=True)
