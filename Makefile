@@ -30,6 +30,17 @@ XPBD_DATA := data/collect-s0
 XPBD_TRAJECTORIES ?= 40 20
 XPBD_TRIALS ?= 40
 
+# The ranking experiment of docs/planning.md: XPBD's parameters searched for the ranking of the
+# planner's own candidates rather than for vertex error (bench/fit_xpbd_ranking.py). 6 tuning states
+# of training garments (seed 5: garments 500 000 + i, never evaluated on; state 6 of seed 5 finds no
+# C_0 / C_max < 0.7 in 20 attempts), 40 corner-pick candidates simulated from each
+# (bench/probe_actions.py), then the random search; writes runs/xpbd-ranking/xpbd_ranking.yaml, not
+# the shipped calibration (it did not rank better on the test states). Each step is skipped when its
+# file exists.
+XPBD_RANKING_DIR := runs/xpbd-ranking
+XPBD_RANKING_STATES ?= 6
+XPBD_RANKING_TRIALS ?= 60
+
 # A CPU-sized perception model of one category (models in src/medor_perception/models, model cards
 # beside them): regenerates its data (training garments seed 0, evaluation garments seed 1, never
 # trained on) and trains from scratch; resumable. Usage: make perception-model CATEGORY=Shirt
@@ -47,7 +58,7 @@ PERCEPTION_EVAL_DATA := data/perception-eval/$(CATEGORY_LOWER)
 PERCEPTION_RUN := runs/perception/$(CATEGORY_LOWER)
 PERCEPTION_MODELS := src/medor_perception/models
 
-.PHONY: setup demo sim-demo test lock clean dynamics-model perception-model xpbd-calibration
+.PHONY: setup demo sim-demo test lock clean dynamics-model perception-model xpbd-calibration xpbd-ranking
 setup: $(STAMPS)/packages
 
 $(STAMPS)/venv: tools/check_prereqs.sh
@@ -91,6 +102,15 @@ xpbd-calibration: setup
 	$(VENV)/bin/medor-calibrate-xpbd --data $(XPBD_DATA) --trials $(XPBD_TRIALS) --train-actions 60 --out src/medor_dynamics/config/xpbd_calibrated.yaml
 	$(VENV)/bin/medor-collect --out $(DYNAMICS_DATA) --categories Trousers Shirt Dress Skirt Jumpsuit --trajectories $(DYNAMICS_TRAJECTORIES) --length 5 --workers 2 --seed 3
 	$(VENV)/bin/medor-calibrate-xpbd --data $(DYNAMICS_DATA) --categories Dress Skirt Jumpsuit --trials $(XPBD_TRIALS) --train-actions 60 --update --out src/medor_dynamics/config/xpbd_calibrated.yaml
+
+xpbd-ranking: $(XPBD_RANKING_DIR)/shirt-outcomes.npz
+	$(PY) bench/fit_xpbd_ranking.py --outcomes $< --trials $(XPBD_RANKING_TRIALS) --out $(XPBD_RANKING_DIR)/xpbd_ranking.yaml
+
+$(XPBD_RANKING_DIR)/shirt-flattening.npz: | setup
+	mkdir -p $(XPBD_RANKING_DIR) && $(VENV)/bin/medor-test-states --category Shirt --task flattening --count $(XPBD_RANKING_STATES) --seed 5 --resolution 0.018 --bending-stiffness 1 --out $@
+
+$(XPBD_RANKING_DIR)/shirt-outcomes.npz: $(XPBD_RANKING_DIR)/shirt-flattening.npz
+	$(PY) bench/probe_actions.py --states $< --indices $(shell seq 0 $$(($(XPBD_RANKING_STATES) - 1))) --candidates 40 --pick-strategies corners --save-outcomes $@
 
 perception-model: setup
 	$(VENV)/bin/medor-collect --out $(PERCEPTION_DATA) --categories $(CATEGORY) --trajectories $(PERCEPTION_TRAJECTORIES) --workers 2 --seed 0

@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import tempfile
 import time
 
@@ -43,9 +44,9 @@ from tqdm import tqdm
 from medor_core.camera import PinholeCamera
 from medor_core.metrics import normalized_improvement_flattening, projected_area
 from medor_core.overrides import field_overrides
-from medor_core.types import EpisodeRequest, RolloutRequest
+from medor_core.types import ClothMesh, EpisodeRequest, RolloutRequest
 from medor_planner.planner import FLATTENING_REWARDS, PlannerConfig, score
-from medor_planner.sampler import PICK_STRATEGIES, SamplerConfig, sample_actions
+from medor_planner.sampler import PICK_STRATEGIES, Candidates, SamplerConfig, sample_actions
 from medor_sim_bridge.episodes import TestStateSpec, generate_test_state, load_test_states, save_test_states
 from medor_sim_bridge.sim_session import SimConfig, SimSession
 from medor_sim_bridge.simulated_rollouts import SimulatedRollouts, executor_mirror
@@ -76,16 +77,29 @@ def override_xpbd(model, items: list[str]):
     return changed(model)
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class StateProbe:
+    """One start state's probe. ni: (K,) NI of each candidate's simulated outcome; rewards: per
+    reward name (K,) rewards (see ``probe_state``); drift: (N,) XPBD no-op motion of each planning
+    vertex, m, or None; planning: the start's ground-truth planning mesh; candidates: the K actions."""
+
+    ni: np.ndarray
+    rewards: dict[str, np.ndarray]
+    drift: np.ndarray | None
+    planning: ClothMesh
+    candidates: Candidates
+
+
 def probe_state(session: SimSession, rollouts: SimulatedRollouts, index: int, coverage_max: float,
                 sampler: SamplerConfig, rng: np.random.Generator,
                 predictor=None, disc_radii: tuple[float, ...] = (),
-                measure_drift: bool = False) -> tuple[np.ndarray, dict[str, np.ndarray], np.ndarray | None]:
-    """(K,) NI of K sampled actions from test state ``index``, and per flattening reward (K,) the
+                measure_drift: bool = False) -> StateProbe:
+    """Simulate K sampled actions from test state ``index``: their NI, and per flattening reward the
     planner's reward of each simulated outcome on the planning mesh (keys ``discs``, ``area``) and,
     with a ``predictor`` (a dynamics_node model), of each predicted outcome (``xpbd/discs``, ...);
     ``disc_radii`` add the discs reward at other radii (``discs@0.015``); with ``measure_drift`` (and
-    a ``predictor``), the (N,) distances it moves the planning vertices in a no-op (a 1 mm lift of
-    vertex 0), else None."""
+    a ``predictor``), the distances it moves the planning vertices in a no-op (a 1 mm lift of
+    vertex 0)."""
     reset = session.reset(EpisodeRequest(initial_state_mode="test_set", test_state_index=index))
     if not reset.success:
         raise SystemExit(f"probe_actions: state {index}: {reset.message}")
@@ -116,7 +130,27 @@ def probe_state(session: SimSession, rollouts: SimulatedRollouts, index: int, co
             drift = np.linalg.norm(noop - planning.positions, axis=1)
     rewards = {prefix + name: score(finals, "flattening", planning, config)
                for prefix, finals in outcomes.items() for name, config in configs.items()}
-    return ni, rewards, drift
+    return StateProbe(ni, rewards, drift, planning, candidates)
+
+
+def save_outcomes(path: str, probes: dict[tuple[str, int], StateProbe]) -> None:
+    """Write every probed state's planning mesh, candidates and simulated NI to one .npz (atomic),
+    the input of ``bench/fit_xpbd_ranking.py``: per probe ``p`` (in the order probed) arrays
+    ``p.positions`` (N, 3), ``p.faces`` (F, 3), ``p.rest_positions`` (N, 3), ``p.picks``,
+    ``p.places`` (K, 3), ``p.pick_vertices`` (K,), ``p.ni`` (K,), and ``meta`` (JSON: category,
+    and per probe its pick strategy and state index)."""
+    arrays, meta = {}, {"probes": []}
+    for p, ((strategy, index), probe) in enumerate(probes.items()):
+        mesh, candidates = probe.planning, probe.candidates
+        arrays.update({f"{p}.positions": mesh.positions, f"{p}.faces": mesh.faces,
+                       f"{p}.rest_positions": mesh.rest_positions, f"{p}.picks": candidates.picks,
+                       f"{p}.places": candidates.places, f"{p}.pick_vertices": candidates.pick_vertices,
+                       f"{p}.ni": probe.ni})
+        meta["category"] = mesh.category
+        meta["probes"].append({"pick_strategy": strategy, "state": index})
+    tmp = f"{path}.tmp.npz"
+    np.savez_compressed(tmp, meta=json.dumps(meta), **arrays)
+    os.replace(tmp, path)
 
 
 def main() -> None:
@@ -136,6 +170,8 @@ def main() -> None:
                         help="also score with the discs reward at these radii, m (the planner's: 0.01)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", help="write every candidate's NI here")
+    parser.add_argument("--save-outcomes", metavar="NPZ", help="write the start meshes, candidates and their NI "
+                        "here (the input of bench/fit_xpbd_ranking.py)")
     args = parser.parse_args()
     states = load_test_states(args.states)
     overrides = parse_overrides(args.mujoco)
@@ -169,7 +205,7 @@ def main() -> None:
         if args.xpbd_param:
             model = override_xpbd(model, args.xpbd_param)
         predictor = RolloutPredictor(model)
-    results, rewards, drift = {}, {}, []
+    probes: dict[tuple[str, int], StateProbe] = {}
     start = time.perf_counter()
     with tqdm(total=len(args.pick_strategies) * len(args.indices), desc="states", unit="state") as bar:
         for strategy in args.pick_strategies:
@@ -178,15 +214,17 @@ def main() -> None:
             for index in args.indices:
                 rng = np.random.default_rng([args.seed, index])
                 # the drift depends on the start state only: measured with the first strategy's candidates
-                ni, rewards[(strategy, index)], state_drift = probe_state(
+                probes[(strategy, index)] = probe_state(
                     session, rollouts, index, states[index].coverage_max, sampler, rng, predictor,
                     tuple(args.disc_radii), measure_drift=strategy == args.pick_strategies[0])
-                results[(strategy, index)] = ni
-                if state_drift is not None:
-                    drift.append(state_drift)
                 bar.update()
     session.close()
     rollouts.close()
+    if args.save_outcomes:
+        save_outcomes(args.save_outcomes, probes)
+    results = {key: probe.ni for key, probe in probes.items()}
+    rewards = {key: probe.rewards for key, probe in probes.items()}
+    drift = [probe.drift for probe in probes.values() if probe.drift is not None]
     print(f"{states[0].category}, states {args.indices}, {args.candidates} candidates each, mujoco {overrides or 'defaults'}"
           f"{' (states regenerated)' if args.regenerate else ''}, "
           f"distance {args.distance}; {time.perf_counter() - start:.0f} s")

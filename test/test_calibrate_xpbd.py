@@ -12,7 +12,7 @@ import yaml
 
 from medor_core.canonical import lying_pose
 from medor_core.types import ClothMesh, RolloutRequest
-from medor_dynamics.calibrate import FITTED_FIELDS, load_calibration, main
+from medor_dynamics.calibrate import FITTED_FIELDS, draw_params, load_calibration, main
 from medor_dynamics.predictor import (
     XPBD_CALIBRATION,
     CategoryModels,
@@ -105,3 +105,14 @@ def test_a_bad_calibration_file_fails_naming_the_file_and_the_field(tmp_path, ca
     with pytest.raises(ValueError, match="no_such.yaml"):
         make_model("xpbd", xpbd_params_file="no_such.yaml")
     assert dataclasses.asdict(load_calibration(calibration)["Trousers"]).keys() == dataclasses.asdict(XpbdParams()).keys()
+
+
+def test_a_search_space_of_its_own_draws_within_its_ranges_and_keeps_the_other_fields():
+    space = {"friction": (0.95, 1.0, "uniform"), "bend_compliance": (1e-5, 2e-5, "log"),
+             "iterations": ((10,), None, "choice")}
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        params = draw_params(rng, space)
+        assert 0.95 <= params.friction <= 1.0 and 1e-5 <= params.bend_compliance <= 2e-5
+        assert params.iterations == 10 and isinstance(params.iterations, int)
+        assert (params.damping, params.relaxation) == (XpbdParams().damping, XpbdParams().relaxation)

@@ -47,9 +47,10 @@ SEARCH_SPACE = {
 FITTED_FIELDS = tuple(SEARCH_SPACE)
 
 
-def draw_params(rng: np.random.Generator) -> XpbdParams:
+def draw_params(rng: np.random.Generator, space: dict = SEARCH_SPACE) -> XpbdParams:
+    """XpbdParams with the fields of ``space`` (shaped as SEARCH_SPACE) drawn at random, the rest defaults."""
     values = {}
-    for name, (low, high, kind) in SEARCH_SPACE.items():
+    for name, (low, high, kind) in space.items():
         if kind == "uniform":
             values[name] = float(rng.uniform(low, high))
         elif kind == "log":
