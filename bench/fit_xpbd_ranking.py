@@ -58,12 +58,17 @@ class CandidateSet:
 
 
 def load_outcomes(path: str) -> list[CandidateSet]:
-    with np.load(path) as data:
-        meta = json.loads(str(data["meta"]))
-        return [CandidateSet(ClothMesh(positions=data[f"{p}.positions"], faces=data[f"{p}.faces"],
-                                       rest_positions=data[f"{p}.rest_positions"], category=meta["category"]),
-                             data[f"{p}.picks"], data[f"{p}.places"], data[f"{p}.pick_vertices"], data[f"{p}.ni"])
-                for p in range(len(meta["probes"]))]
+    """The candidate sets of one ``probe_actions.py --save-outcomes`` file; any other file exits
+    naming it and what is missing."""
+    try:
+        with np.load(path) as data:
+            meta = json.loads(str(data["meta"]))
+            return [CandidateSet(ClothMesh(positions=data[f"{p}.positions"], faces=data[f"{p}.faces"],
+                                           rest_positions=data[f"{p}.rest_positions"], category=meta["category"]),
+                                 data[f"{p}.picks"], data[f"{p}.places"], data[f"{p}.pick_vertices"], data[f"{p}.ni"])
+                    for p in range(len(meta["probes"]))]
+    except (OSError, KeyError, ValueError, TypeError) as error:
+        raise SystemExit(f"--outcomes {path}: not a probe_actions.py --save-outcomes file ({error})") from None
 
 
 def score_model(model, sets: list[CandidateSet]) -> dict[str, tuple[float, float]]:
