@@ -1,5 +1,5 @@
-"""run_node and Worker: a node ends cleanly on SIGTERM at any moment of its life, its constructor
-included, and on SIGINT once it spins, and leaves no thread behind."""
+"""run_node and Worker: a node ends cleanly on SIGTERM or SIGINT at any moment of its life, rclpy.init
+and its constructor included, and leaves no thread behind."""
 
 from __future__ import annotations
 
@@ -54,12 +54,9 @@ SIGNAL_AT_RANDOM_MOMENTS = textwrap.dedent("""
             timer.start()
         try:
             code = run_node(Node, "signalled", ["signalled"])
+            timer.join()  # a KeyboardInterrupt landing after run_node returned fails the run too
         except BaseException as error:
             code = f"{type(error).__name__}: {error}"
-        try:
-            timer.join()
-        except KeyboardInterrupt:  # known, not fixed: rclpy passes SIGINT on to Python after its shutdown,
-            pass                   # so its KeyboardInterrupt can land after run_node returned
         return code
 
     # one run signalled well after its start first: it imports what the node loads lazily (message
@@ -88,17 +85,19 @@ def test_a_worker_starts_its_thread_with_the_first_job_and_stop_joins_it():
     assert worker.submit(order.append, 5).cancelled()  # a stopped worker takes no more jobs
 
 
-def test_sigterm_at_any_moment_and_sigint_once_spinning_end_a_node_quietly_and_leave_no_thread():
+def test_sigterm_and_sigint_at_any_moment_end_a_node_quietly_and_leave_no_thread():
     # Before run_node took an RCLError from the shut-down context for the shutdown it is, 7 of 100
     # SIGTERMs ended in a traceback; before the worker started with its first job, a constructor cut
     # short left the worker's thread running and the process never exited.
     #
-    # SIGINT is signalled once the node spins: rclpy passes SIGINT on to Python, and the
-    # KeyboardInterrupt lands wherever the main thread is; in a node's first milliseconds (rclpy.init,
-    # its constructor) that left 1 segfault and 1 hang at exit in 40 processes of 100 SIGINTs each,
-    # and a segfault in CI's run at 50-150 ms after the start on a loaded machine (rclpy's, not fixed
-    # here; SIGTERM, which rclpy keeps to itself: 0 in 30 x 100).
-    for signal_name, moment, runs in (("SIGTERM", "from_start", 100), ("SIGINT", "once_up", 30)):
+    # rclpy passes SIGINT on to Python; before run_node deferred Python's KeyboardInterrupt to the
+    # spin (node_main.DeferredInterrupt), it landed wherever the main thread was: in a node's first
+    # milliseconds (rclpy.init, its constructor) that left 1 segfault and 1 hang at exit in 40
+    # processes of 100 SIGINTs each, a segfault in CI's run at 50-150 ms after the start on a loaded
+    # machine, and KeyboardInterrupts after run_node had returned. SIGTERM, which rclpy keeps to
+    # itself: 0 in 30 x 100.
+    for signal_name, moment, runs in (("SIGTERM", "from_start", 100), ("SIGINT", "from_start", 100),
+                                      ("SIGINT", "once_up", 30)):
         done = subprocess.run([sys.executable, "-c", SIGNAL_AT_RANDOM_MOMENTS, signal_name, moment, str(runs)],
                               capture_output=True, text=True, timeout=120)  # 3 s each here; a thread left behind hangs it
         assert done.returncode == 0, done.stdout + done.stderr

@@ -10,11 +10,22 @@ SIGTERMs at a random moment of a node's first 50 ms); an ``RCLError`` once the c
 ``ok()`` is that same shutdown, and ends the node as quietly. A
 node that cannot start (a bad parameter, model or checkpoint: a ``ValueError`` from its
 constructor) prints ``<node>: error: <what, naming the file and field>`` and exits with code 2.
+
+SIGINT: rclpy's handler wakes the executor and passes the signal on to Python's, whose default
+raises ``KeyboardInterrupt`` wherever the main thread is: inside ``rclpy.init`` (whose context is
+made before rclpy's handlers exist), a ``create_*`` call of the constructor, the thread pool's
+start in the first spin, or after ``run_node`` returned. That left segfaults, hangs at exit (a
+pool thread left waiting) and stray tracebacks (2 in 4 000 SIGINTs at a random moment of a node's
+first 40 ms). So ``run_node`` sets Python's SIGINT handler to ``SigintAsSigterm``: a SIGINT ends
+the node the way SIGTERM does.
 """
 
 from __future__ import annotations
 
+import os
+import signal
 import sys
+import threading
 from typing import Callable
 
 import rclpy
@@ -22,11 +33,56 @@ from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 
 
+class SigintAsSigterm:
+    """Python's SIGINT handler for one ``run_node``: it never raises. While the node spins it sends
+    the process SIGTERM, which rclpy's own handler turns into the context's shutdown (the path that
+    ends a spin cleanly at any moment); before (``rclpy.init``, the constructor) it records the
+    signal, and the node ends without spinning; during the clean-up it is dropped."""
+
+    def __init__(self):
+        self.received = False
+        self.spinning = False
+        self.previous = signal.getsignal(signal.SIGINT)
+
+    def __call__(self, signum, frame) -> None:
+        self.received = True
+        if self.spinning:
+            self.spinning = False
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    @classmethod
+    def install(cls) -> "SigintAsSigterm | None":
+        """Set as Python's SIGINT handler (before ``rclpy.init``, whose handler passes SIGINT on to
+        it); None off the main thread, where Python cannot set handlers."""
+        if threading.current_thread() is not threading.main_thread():
+            return None
+        handler = cls()
+        signal.signal(signal.SIGINT, handler)
+        return handler
+
+    def start_spinning(self) -> bool:
+        """True when the node may spin: no SIGINT came yet (one from now on sends SIGTERM)."""
+        self.spinning = True
+        return not self.received
+
+    def uninstall(self) -> None:
+        """Python's previous handler back (after ``rclpy.try_shutdown`` took rclpy's own away)."""
+        self.spinning = False
+        if self.previous is not None:  # None: it was not set from Python, and cannot be set back
+            signal.signal(signal.SIGINT, self.previous)
+
+
 def run_node(make_node: Callable[[list[str]], object], name: str, args: list[str] | None = None,
              num_threads: int = 4) -> int:
     """Run the node that ``make_node(argv)`` builds until shutdown; returns the exit code."""
     argv = list(sys.argv if args is None else args)
-    rclpy.init(args=argv)
+    interrupt = SigintAsSigterm.install()
+    try:
+        rclpy.init(args=argv)
+    except BaseException:
+        if interrupt is not None:
+            interrupt.uninstall()
+        raise
     node = None
     executor = MultiThreadedExecutor(num_threads=num_threads)
     try:
@@ -36,15 +92,20 @@ def run_node(make_node: Callable[[list[str]], object], name: str, args: list[str
             print(f"{name}: error: {error}", file=sys.stderr, flush=True)
             return 2
         executor.add_node(node)
-        executor.spin()
+        if interrupt is None or interrupt.start_spinning():
+            executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except _rclpy.RCLError:
         if rclpy.ok():
             raise  # a real error, not the shutdown racing the executor or the constructor
     finally:
+        if interrupt is not None:
+            interrupt.spinning = False  # a SIGINT from now on is dropped: the node is ending
         executor.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        if interrupt is not None:
+            interrupt.uninstall()
     return 0
