@@ -21,11 +21,14 @@ overrides ``MujocoParams`` fields for the candidates (not for the saved start st
 simulator changes are compared on the same starts and the same candidates; with ``--regenerate``
 the test states themselves (start poses and C_max) are made again by the test-state protocol under
 the overridden physics (same garments, same seeds), since a start made by other physics is not at
-rest in these.
+rest in these. ``--save-outcomes FILE.npz`` keeps each start's planning mesh, candidates and NI for
+``bench/rank_dynamics.py`` and ``bench/fit_xpbd_ranking.py``, which score a dynamics model's ranking
+of them without the simulator.
 
 Usage: .venv/bin/python bench/probe_actions.py --states runs/table/test_states/shirt-flattening.npz
 [--indices 0 1 2] [--candidates 40] [--pick-strategies bbox corners] [--mujoco friction=1.2]
 [--regenerate] [--xpbd xpbd_calibrated.yaml [--xpbd-param bend_compliance=1e-4]] [--json out.json]
+[--save-outcomes outcomes.npz]
 """
 
 from __future__ import annotations
