@@ -1,16 +1,17 @@
 """Fit XPBD's parameters to what the planner needs from it: ranking candidate actions as the simulator does.
 
-``medor-calibrate-xpbd`` fits XPBD to the mean vertex error of recorded pick-and-places (the data
-collection's actions, lifted 3 cm). The planner instead needs XPBD's predicted reward to order the
-candidates of one start state as their simulated outcomes order them, and its sampler lifts the
-cloth up to 20 cm. This script reads candidate sets simulated from tuning states
+``medor-calibrate-xpbd`` fits XPBD to the mean vertex error of recorded pick-and-places. The
+planner instead needs XPBD's predicted reward to order the candidates of one start state as their
+simulated outcomes order them. This script reads candidate sets simulated from tuning states
 (``bench/probe_actions.py --save-outcomes``; states of garment seeds never used for evaluation) and
-runs a seeded random search over the same fields and ranges as ``medor-calibrate-xpbd`` (trial 0:
-the XPBD defaults, trial 1: ``--start`` when given), each trial scored by the mean over the states
-of Spearman's rho between the planner's ``--reward`` of XPBD's prediction and the simulated NI.
-It prints every trial and writes the best as a ``medor-calibrate-xpbd`` file (one section, the
-category of the outcomes; atomic; with ``--update`` into an existing file, as medor-calibrate-xpbd
-does), which ``probe_actions.py --xpbd``, dynamics_node and the planner read.
+runs a seeded random search over the calibration's fields, with wider ranges
+(``RANKING_SEARCH_SPACE``; trial 0: the XPBD defaults, trial 1: ``--start`` when given), each trial
+scored by the mean over the states of Spearman's rho between the planner's ``--reward`` of XPBD's
+prediction and the simulated NI. It prints every trial and writes the best as a
+``medor-calibrate-xpbd`` file (one section, the category of the outcomes; atomic; with ``--update``
+into an existing file, as medor-calibrate-xpbd does), which ``probe_actions.py --xpbd``,
+dynamics_node and the planner read. This module also owns the outcome files' format
+(``save_outcomes``, ``load_outcomes``).
 
 Usage: .venv/bin/python bench/fit_xpbd_ranking.py --outcomes runs/tune-shirt/outcomes.npz --trials 40
 --out runs/tune-shirt/xpbd_ranking.yaml
@@ -32,7 +33,7 @@ from scipy.stats import spearmanr
 from tqdm import tqdm
 
 from medor_core.types import ClothMesh, RolloutRequest
-from medor_dynamics.calibrate import SEARCH_SPACE, draw_params, load_calibration
+from medor_dynamics.calibrate import FITTED_FIELDS, SEARCH_SPACE, draw_params, load_calibration, write_atomically
 from medor_dynamics.predictor import RolloutPredictor, resolve_xpbd_params_file
 from medor_dynamics.xpbd import XpbdModel, XpbdParams
 from medor_planner.planner import FLATTENING_REWARDS, PlannerConfig, score
@@ -42,7 +43,6 @@ from medor_planner.planner import FLATTENING_REWARDS, PlannerConfig, score
 #: bending, whole-share friction) and with more iterations for the stiffer constraints.
 RANKING_SEARCH_SPACE = {**SEARCH_SPACE, "friction": (0.0, 1.0, "uniform"), "bend_compliance": (1e-5, 3e-2, "log"),
                         "iterations": ((4, 5, 6, 8, 10), None, "choice")}
-FITTED_FIELDS = tuple(RANKING_SEARCH_SPACE)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -55,6 +55,24 @@ class CandidateSet:
     places: np.ndarray
     pick_vertices: np.ndarray
     ni: np.ndarray
+
+
+def save_outcomes(path: str, sets: list[CandidateSet], labels: list[dict]) -> None:
+    """Write candidate sets (one category) to one .npz (atomic): per set ``p`` arrays
+    ``p.positions`` (N, 3), ``p.faces`` (F, 3), ``p.rest_positions`` (N, 3), ``p.picks``,
+    ``p.places`` (K, 3), ``p.pick_vertices`` (K,), ``p.ni`` (K,), and ``meta`` (JSON: the category,
+    and ``labels[p]`` of each set under ``probes``)."""
+    arrays = {}
+    for p, candidates in enumerate(sets):
+        mesh = candidates.mesh
+        arrays.update({f"{p}.positions": mesh.positions, f"{p}.faces": mesh.faces,
+                       f"{p}.rest_positions": mesh.rest_positions, f"{p}.picks": candidates.picks,
+                       f"{p}.places": candidates.places, f"{p}.pick_vertices": candidates.pick_vertices,
+                       f"{p}.ni": candidates.ni})
+    meta = {"category": sets[0].mesh.category if sets else "", "probes": list(labels)}
+    tmp = f"{path}.tmp.npz"
+    np.savez_compressed(tmp, meta=json.dumps(meta), **arrays)
+    os.replace(tmp, path)
 
 
 def load_outcomes(path: str) -> list[CandidateSet]:
@@ -134,12 +152,9 @@ def main() -> None:
         load_calibration(out)  # a broken file fails here, naming the field
         document = yaml.safe_load(out.read_text())
     document["categories"][category] = section
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.tmp")
-    tmp.write_text("# XPBD parameters per category, fitted to simulator motion (medor-calibrate-xpbd) or to "
-                   "simulated candidate rankings (bench/fit_xpbd_ranking.py): each section names its fit\n"
-                   + yaml.safe_dump(document, sort_keys=False))
-    os.replace(tmp, out)
+    write_atomically(out, "# XPBD parameters per category, fitted to simulator motion (medor-calibrate-xpbd) or to "
+                     "simulated candidate rankings (bench/fit_xpbd_ranking.py): each section names its fit\n"
+                     + yaml.safe_dump(document, sort_keys=False))
     print(f"{category}: best trial {best}: rho {results[best][0]:+.3f} (defaults {results[0][0]:+.3f}), NI of its "
           f"pick {results[best][1]:+.3f} (defaults {results[0][1]:+.3f}; best of the candidates "
           f"{section['best_of_candidates_ni']:+.3f}); written to {out}")

@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import tempfile
 import time
 
@@ -136,24 +135,14 @@ def probe_state(session: SimSession, rollouts: SimulatedRollouts, index: int, co
     return StateProbe(ni, rewards, drift, planning, candidates)
 
 
-def save_outcomes(path: str, probes: dict[tuple[str, int], StateProbe]) -> None:
-    """Write every probed state's planning mesh, candidates and simulated NI to one .npz (atomic),
-    the input of ``bench/fit_xpbd_ranking.py``: per probe ``p`` (in the order probed) arrays
-    ``p.positions`` (N, 3), ``p.faces`` (F, 3), ``p.rest_positions`` (N, 3), ``p.picks``,
-    ``p.places`` (K, 3), ``p.pick_vertices`` (K,), ``p.ni`` (K,), and ``meta`` (JSON: category,
-    and per probe its pick strategy and state index)."""
-    arrays, meta = {}, {"probes": []}
-    for p, ((strategy, index), probe) in enumerate(probes.items()):
-        mesh, candidates = probe.planning, probe.candidates
-        arrays.update({f"{p}.positions": mesh.positions, f"{p}.faces": mesh.faces,
-                       f"{p}.rest_positions": mesh.rest_positions, f"{p}.picks": candidates.picks,
-                       f"{p}.places": candidates.places, f"{p}.pick_vertices": candidates.pick_vertices,
-                       f"{p}.ni": probe.ni})
-        meta["category"] = mesh.category
-        meta["probes"].append({"pick_strategy": strategy, "state": index})
-    tmp = f"{path}.tmp.npz"
-    np.savez_compressed(tmp, meta=json.dumps(meta), **arrays)
-    os.replace(tmp, path)
+def save_probes(path: str, probes: dict[tuple[str, int], StateProbe]) -> None:
+    """Every probed state's planning mesh, candidates and simulated NI, in the order probed, as a
+    ``fit_xpbd_ranking.save_outcomes`` file (labelled by pick strategy and state index)."""
+    from fit_xpbd_ranking import CandidateSet, save_outcomes
+
+    sets = [CandidateSet(probe.planning, probe.candidates.picks, probe.candidates.places,
+                         probe.candidates.pick_vertices, probe.ni) for probe in probes.values()]
+    save_outcomes(path, sets, [{"pick_strategy": strategy, "state": index} for strategy, index in probes])
 
 
 def main() -> None:
@@ -224,7 +213,7 @@ def main() -> None:
     session.close()
     rollouts.close()
     if args.save_outcomes:
-        save_outcomes(args.save_outcomes, probes)
+        save_probes(args.save_outcomes, probes)
     results = {key: probe.ni for key, probe in probes.items()}
     rewards = {key: probe.rewards for key, probe in probes.items()}
     drift = [probe.drift for probe in probes.values() if probe.drift is not None]

@@ -67,7 +67,6 @@ class SigintAsSigterm:
 
     def uninstall(self) -> None:
         """Python's previous handler back (after ``rclpy.try_shutdown`` took rclpy's own away)."""
-        self.spinning = False
         if self.previous is not None:  # None: it was not set from Python, and cannot be set back
             signal.signal(signal.SIGINT, self.previous)
 

@@ -90,7 +90,8 @@ def load_calibration(path: str | Path) -> dict[str, XpbdParams]:
     return table
 
 
-def _write_atomically(path: Path, text: str) -> None:
+def write_atomically(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file beside it (its directory made first)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(text)
@@ -164,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{1000 * default:.1f} mm defaults, {1000 * still:.1f} mm no motion ({actions} actions): "
               + ("defaults kept (gain below --min-gain)" if kept_defaults else
                  f"params {document['categories'][category]['params']}"), flush=True)
-        _write_atomically(Path(args.out), "# medor-calibrate-xpbd output: XPBD parameters per category, fitted to "
+        write_atomically(Path(args.out), "# medor-calibrate-xpbd output: XPBD parameters per category, fitted to "
                           "recorded simulator motion\n" + yaml.safe_dump(document, sort_keys=False))
     return 0
 
