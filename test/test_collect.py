@@ -82,6 +82,16 @@ def test_resuming_with_other_settings_is_refused(tmp_path):
         collect(tmp_path, changed, progress=False)
 
 
+def test_more_categories_extend_a_collection_and_keep_its_shards(tmp_path):
+    collect(tmp_path, CollectConfig(trajectories=1, **TINY), progress=False)
+    skirt = (tmp_path / "skirt-00000.npz").read_bytes()
+    extended = CollectConfig(trajectories=(1, 1), **{**TINY, "categories": ("Skirt", "Dress")})
+    manifest = collect(tmp_path, extended, progress=False)
+    assert manifest["complete"] and [s["category"] for s in manifest["shards"]] == ["Skirt", "Dress"]
+    assert (tmp_path / "skirt-00000.npz").read_bytes() == skirt, "the shard present was redone"
+    assert [t.category for t in read_dataset(tmp_path)] == ["Skirt", "Dress"]
+
+
 def test_a_manifest_records_the_physics_and_the_settling_and_older_ones_are_not_mixed_with_new_data(tmp_path):
     import json
 

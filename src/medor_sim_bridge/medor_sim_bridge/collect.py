@@ -14,7 +14,8 @@ Shard ``k`` of a category holds trajectories ``[k * shard_size, (k + 1) * shard_
 written to a hidden temporary file and renamed into place, so a kill at any moment leaves only
 whole shards visible; a restart skips the shards that exist, removes stale temporary files and
 produces the rest. ``manifest.json`` (rewritten atomically after every shard) lists the shards and
-the collection settings; a restart with other settings is refused. The format itself (trajectory,
+the collection settings; a restart with other settings is refused, except that more trajectories or
+more categories extend the collection (the shards present are kept). The format itself (trajectory,
 shards, manifest) is ``medor_core.dataset``, which training reads without the simulator.
 """
 
@@ -191,8 +192,10 @@ def check_resumable(directory: Path, config: CollectConfig) -> None:
     except (json.JSONDecodeError, KeyError) as error:
         raise SystemExit(f"medor-collect: {path}: unreadable manifest ({error}); move it away to start over")
     for key, value in config.to_json().items():
-        if key in ("trajectories",):
-            continue  # asking for more (or fewer) trajectories extends (or stops) the same collection
+        if key in ("trajectories", "categories"):
+            # more (or fewer) trajectories or categories extend (or stop) the same collection: trajectory i
+            # of a category depends on (seed, category, i) alone, so the shards present stay valid
+            continue
         there = stored.get(key, FIELDS_OF_OLDER_MANIFESTS.get(key))
         if there != value:
             raise SystemExit(f"medor-collect: {path}: field '{key}' is {there!r} there but {value!r} "
