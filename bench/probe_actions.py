@@ -23,12 +23,15 @@ the test states themselves (start poses and C_max) are made again by the test-st
 the overridden physics (same garments, same seeds), since a start made by other physics is not at
 rest in these. ``--save-outcomes FILE.npz`` keeps each start's planning mesh, candidates and NI for
 ``bench/rank_dynamics.py`` and ``bench/fit_xpbd_ranking.py``, which score a dynamics model's ranking
-of them without the simulator.
+of them without the simulator. ``--jitter M`` moves every candidate's pick and place M metres in a
+random horizontal direction: compared with a run without it (same seed, same candidates otherwise)
+it measures how much the simulated outcome itself depends on an error of M in the action, the
+ranking any model that is off by that much can reach.
 
 Usage: .venv/bin/python bench/probe_actions.py --states runs/table/test_states/shirt-flattening.npz
 [--indices 0 1 2] [--candidates 40] [--pick-strategies bbox corners] [--mujoco friction=1.2]
 [--regenerate] [--xpbd xpbd_calibrated.yaml [--xpbd-param bend_compliance=1e-4]] [--json out.json]
-[--save-outcomes outcomes.npz]
+[--save-outcomes outcomes.npz] [--jitter 0.005]
 """
 
 from __future__ import annotations
@@ -95,18 +98,24 @@ class StateProbe:
 def probe_state(session: SimSession, rollouts: SimulatedRollouts, index: int, coverage_max: float,
                 sampler: SamplerConfig, rng: np.random.Generator,
                 predictor=None, disc_radii: tuple[float, ...] = (),
-                measure_drift: bool = False) -> StateProbe:
+                measure_drift: bool = False, jitter: float = 0.0) -> StateProbe:
     """Simulate K sampled actions from test state ``index``: their NI, and per flattening reward the
     planner's reward of each simulated outcome on the planning mesh (keys ``discs``, ``area``) and,
     with a ``predictor`` (a dynamics_node model), of each predicted outcome (``xpbd/discs``, ...);
     ``disc_radii`` add the discs reward at other radii (``discs@0.015``); with ``measure_drift`` (and
     a ``predictor``), the distances it moves the planning vertices in a no-op (a 1 mm lift of
-    vertex 0)."""
+    vertex 0); ``jitter`` (m) moves every pick and every place that far in a random horizontal
+    direction after sampling (the same candidates as without it, from the same ``rng`` state)."""
     reset = session.reset(EpisodeRequest(initial_state_mode="test_set", test_state_index=index))
     if not reset.success:
         raise SystemExit(f"probe_actions: state {index}: {reset.message}")
     observation = session.observe()
     candidates = sample_actions(observation.cloth, session.camera, rng, sampler)
+    if jitter:
+        angles = rng.uniform(0.0, 2.0 * np.pi, (2, len(candidates.picks)))
+        offsets = jitter * np.stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)], axis=-1)  # (2, K, 3)
+        candidates = dataclasses.replace(candidates, picks=candidates.picks + offsets[0],
+                                         places=candidates.places + offsets[1])
     full = observation.full
     request = RolloutRequest(mesh=full, picks=candidates.picks, places=candidates.places,
                              pick_vertices=np.zeros(len(candidates.picks), np.int64))
@@ -160,6 +169,9 @@ def main() -> None:
                         help="XpbdParams overrides of --xpbd's model, every category")
     parser.add_argument("--disc-radii", type=float, nargs="*", default=[],
                         help="also score with the discs reward at these radii, m (the planner's: 0.01)")
+    parser.add_argument("--jitter", type=float, default=0.0, metavar="M",
+                        help="move every sampled pick and place M metres in a random horizontal direction: "
+                        "the simulator's own sensitivity to a small error in the action")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", help="write every candidate's NI here")
     parser.add_argument("--save-outcomes", metavar="NPZ", help="write the start meshes, candidates and their NI "
@@ -208,7 +220,8 @@ def main() -> None:
                 # the drift depends on the start state only: measured with the first strategy's candidates
                 probes[(strategy, index)] = probe_state(
                     session, rollouts, index, states[index].coverage_max, sampler, rng, predictor,
-                    tuple(args.disc_radii), measure_drift=strategy == args.pick_strategies[0])
+                    tuple(args.disc_radii), measure_drift=strategy == args.pick_strategies[0],
+                    jitter=args.jitter)
                 bar.update()
     session.close()
     rollouts.close()
@@ -218,6 +231,7 @@ def main() -> None:
     rewards = {key: probe.rewards for key, probe in probes.items()}
     drift = [probe.drift for probe in probes.values() if probe.drift is not None]
     print(f"{states[0].category}, states {args.indices}, {args.candidates} candidates each, mujoco {overrides or 'defaults'}"
+          f"{f', actions jittered {args.jitter * 1000:g} mm' if args.jitter else ''}"
           f"{' (states regenerated)' if args.regenerate else ''}, "
           f"distance {args.distance}; {time.perf_counter() - start:.0f} s")
     print("start states: " + ", ".join(f"{i}: C_0/C_max {states[i].coverage_0 / states[i].coverage_max:.3f} "

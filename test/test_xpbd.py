@@ -42,6 +42,17 @@ def test_a_pull_brings_the_picked_vertex_to_the_place_point(sheet):
     np.testing.assert_allclose(held[[0, 1], [0, 40]], places, atol=1e-5)
 
 
+def test_frames_hold_the_start_and_every_step_ending_in_the_final_positions(sheet):
+    picks = sheet.positions[[0, 40]]
+    places = picks + [0.06, 0.02, 0.04]
+    config = RolloutConfig(pull_steps=3, settle_steps=2)
+    frames = rollout(XpbdModel(), sheet, picks, places, config=config, frames=True)
+    assert frames.shape == (2, 1 + 3 + 2, sheet.num_vertices, 3)
+    np.testing.assert_allclose(frames[:, 0], np.broadcast_to(sheet.positions, frames[:, 0].shape), atol=1e-6)
+    np.testing.assert_allclose(frames[[0, 1], 3, [0, 40]], places, atol=1e-5)  # held at the place after the pull
+    np.testing.assert_array_equal(frames[:, -1], rollout(XpbdModel(), sheet, picks, places, config=config))
+
+
 def test_a_pull_keeps_edge_lengths_within_5_percent(sheet):
     edges = unique_edges(sheet.faces)
     rest = edge_lengths(sheet.positions, edges)

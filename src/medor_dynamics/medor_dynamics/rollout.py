@@ -43,8 +43,9 @@ def nearest_vertices(positions: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def rollout(model, mesh: ClothMesh, picks: np.ndarray, places: np.ndarray, pick_vertices: np.ndarray | None = None,
-            config: RolloutConfig = RolloutConfig()) -> np.ndarray:
-    """(K, N, 3) float32 predicted final positions of K pick-and-places from ``mesh``."""
+            config: RolloutConfig = RolloutConfig(), frames: bool = False) -> np.ndarray:
+    """(K, N, 3) float32 predicted final positions of K pick-and-places from ``mesh``; with
+    ``frames``, (K, 1 + pull_steps + settle_steps, N, 3): the start and every model step."""
     device, dtype = torch.device(config.device), getattr(torch, config.dtype)
     positions = mesh.positions.astype(np.float64)
     rest = mesh.rest_positions if mesh.rest_positions is not None else mesh.positions
@@ -61,13 +62,17 @@ def rollout(model, mesh: ClothMesh, picks: np.ndarray, places: np.ndarray, pick_
         picked = torch.as_tensor(vertices[start:stop], device=device)
         begin = torch.as_tensor(positions[vertices[start:stop]], dtype=dtype, device=device)
         end = torch.as_tensor(places[start:stop], dtype=dtype, device=device)
+        steps = [state] if frames else []
         with torch.no_grad():
             for step in range(config.pull_steps + config.settle_steps):
                 pulling = step < config.pull_steps
                 picker = begin + (end - begin) * ((step + 1) / config.pull_steps) if pulling else None
                 new = model.step(history, picked, picker, constants)
                 history = torch.cat([history[:, 1:], new[:, None]], dim=1)
-        finals.append(history[:, -1].to(torch.float32).cpu().numpy())
+                if frames:
+                    steps.append(new)
+        done = torch.stack(steps, dim=1) if frames else history[:, -1]
+        finals.append(done.to(torch.float32).cpu().numpy())
     return np.concatenate(finals)
 
 
