@@ -40,7 +40,7 @@ def test_the_calibration_file_holds_the_best_trial_and_its_errors(calibration):
     assert set(section["params"]) == set(FITTED_FIELDS)
     assert section["train_error_mm"] <= section["defaults_train_error_mm"]  # trial 0 is the defaults
     assert 0 < section["held_out_error_mm"] and 0 < section["no_motion_held_out_mm"]
-    assert section["held_out_actions"] == 2
+    assert section["held_out_actions"] == 2 and section["held_out_trajectories"] == 1
     best = XpbdParams(**{**dataclasses.asdict(XpbdParams()), **section["best_trial_params"]})
     if section["kept_defaults"]:  # the best trial did not beat the defaults by 5% on the held-out actions
         assert section["params"] == {name: getattr(XpbdParams(), name) for name in FITTED_FIELDS}
@@ -61,6 +61,16 @@ def test_an_update_adds_categories_of_another_directory_and_keeps_the_others(cal
     assert document["categories"]["Shirt"]["data"] == [str(shirt_dataset)]
     assert document["categories"]["Trousers"]["data"] == before["data"]
     assert set(load_calibration(out)) == {"Trousers", "Shirt"}
+
+
+def test_a_larger_validation_fraction_holds_out_more_trajectories(dataset, tmp_path):
+    out = tmp_path / "half.yaml"
+    assert main(["--data", str(dataset), "--out", str(out), "--trials", "1", "--train-actions", "1",
+                 "--validation-fraction", "0.5"]) == 0
+    section = yaml.safe_load(out.read_text())["categories"]["Trousers"]
+    assert section["held_out_trajectories"] == 2 and section["held_out_actions"] == 4  # 2 of the 3 trajectories
+    with pytest.raises(SystemExit):
+        main(["--data", str(dataset), "--out", str(out), "--validation-fraction", "1"])
 
 
 def test_the_shipped_calibration_loads_and_names_its_categories():

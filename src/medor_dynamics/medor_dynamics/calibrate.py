@@ -1,7 +1,8 @@
 """``medor-calibrate-xpbd``: fit the XPBD model's parameters per category to recorded simulator motion.
 
 For each category of a medor-collect directory, the trajectories are split as the GNN's training
-splits them (the first ``validation_fraction`` held out), and a seeded random search over
+splits them (the first ``validation_fraction`` held out; ``--validation-fraction`` for small
+collections), and a seeded random search over
 ``friction``, ``damping``, ``bend_compliance``, ``relaxation`` and ``iterations`` (trial 0: the
 current defaults) minimises the final mean vertex error of up to ``--train-actions`` recorded
 pick-and-places of the training split (``medor_dynamics.train.validation_error``: each action
@@ -114,12 +115,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--categories", nargs="*", help="default: every category in the data")
     parser.add_argument("--min-gain", type=float, default=0.05,
                         help="keep the defaults unless the best trial's held-out error is this share lower")
+    parser.add_argument("--validation-fraction", type=float, default=TrainConfig.validation_fraction,
+                        help="share of each category's trajectories held out (first ones; at least one); the "
+                        "default is medor-train-dynamics'")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--torch-threads", type=int, default=1)
     args = parser.parse_args(argv)
+    if not 0.0 < args.validation_fraction < 1.0:
+        parser.error(f"--validation-fraction: {args.validation_fraction} is not in (0, 1)")
     torch.set_num_threads(args.torch_threads)
     # held out per category of each directory, as medor-train-dynamics holds out
-    held_out_all, training_all = split_records(load_records(args.data), TrainConfig.validation_fraction)
+    held_out_all, training_all = split_records(load_records(args.data), args.validation_fraction)
     present = sorted({record.category for record in training_all})
     categories = args.categories or present
     missing = [c for c in categories if c not in present]
@@ -159,6 +165,7 @@ def main(argv: list[str] | None = None) -> int:
             "best_trial_params": {name: getattr(best, name) for name in FITTED_FIELDS},
             "held_out_error_mm": round(1000 * calibrated, 1), "defaults_held_out_error_mm": round(1000 * default, 1),
             "no_motion_held_out_mm": round(1000 * still, 1), "held_out_actions": actions,
+            "held_out_trajectories": len(held_out),
             "train_error_mm": round(1000 * min(errors), 1), "defaults_train_error_mm": round(1000 * errors[0], 1),
             "search_s": round(time.perf_counter() - start, 1)}
         print(f"{category}: held-out final mean vertex error {1000 * calibrated:.1f} mm best trial, "
