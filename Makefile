@@ -21,13 +21,14 @@ DYNAMICS_EPOCHS ?= 30
 DYNAMICS_NOISE ?= 1e-3
 
 # Per-category XPBD parameters (src/medor_dynamics/config/xpbd_calibrated.yaml), fitted to recorded
-# simulator motion of training garments (Shirt, Trousers: seed 0; Dress, Skirt, Jumpsuit: the
-# dynamics data, seed 3; the evaluation's test garments are never used): collects the data
-# (resumable) and runs the random search.
-# Shirt 40 and Trousers 20 trajectories under the bending springs (about 1-3 min a trajectory per
-# worker: settling to rest and the spring forces; 120 and 60 on the limp cloth before 2026-12-17).
+# simulator motion of training garments (seed 0, all five categories; the evaluation's test garments
+# are never used): collects the data (resumable) and runs the random search.
+# Under the bending springs: Shirt 40, Trousers 20, Dress, Skirt and Jumpsuit 12 trajectories each
+# (about 1-3 min a trajectory per worker: settling to rest and the spring forces; 120 and 60 on the
+# limp cloth before 2026-12-17); the three small sets hold out 2 of their 12 (--validation-fraction).
 XPBD_DATA := data/collect-s0
-XPBD_TRAJECTORIES ?= 40 20
+XPBD_CATEGORIES := Shirt Trousers Dress Skirt Jumpsuit
+XPBD_TRAJECTORIES ?= 40 20 12 12 12
 XPBD_TRIALS ?= 40
 
 # The ranking experiment of docs/planning.md: XPBD's parameters searched for the ranking of the
@@ -92,16 +93,15 @@ test: setup
 	$(PY) -m pytest
 
 dynamics-model: setup
-	$(VENV)/bin/medor-collect --out $(XPBD_DATA) --categories Shirt Trousers --trajectories $(XPBD_TRAJECTORIES) --length 5 --workers 2 --seed 0
+	$(VENV)/bin/medor-collect --out $(XPBD_DATA) --categories $(XPBD_CATEGORIES) --trajectories $(XPBD_TRAJECTORIES) --length 5 --workers 2 --seed 0
 	$(VENV)/bin/medor-collect --out $(DYNAMICS_DATA) --categories Trousers Shirt Dress Skirt Jumpsuit --trajectories $(DYNAMICS_TRAJECTORIES) --length 5 --workers 2 --seed 3
 	$(VENV)/bin/medor-train-dynamics --data $(XPBD_DATA) $(DYNAMICS_DATA) --out $(DYNAMICS_RUN) --model cpu --epochs $(DYNAMICS_EPOCHS) --batches-per-epoch 400 --learning-rate 3e-4 --noise-std $(DYNAMICS_NOISE) --seed 0 --threads 1
 	mkdir -p models && cp $(DYNAMICS_RUN)/model.pt models/gnn_cpu.pt && cp $(DYNAMICS_RUN)/metrics.json models/gnn_cpu_metrics.json && cp $(DYNAMICS_RUN)/loss.png models/gnn_cpu_loss.png
 
 xpbd-calibration: setup
-	$(VENV)/bin/medor-collect --out $(XPBD_DATA) --categories Shirt Trousers --trajectories $(XPBD_TRAJECTORIES) --length 5 --workers 2 --seed 0
-	$(VENV)/bin/medor-calibrate-xpbd --data $(XPBD_DATA) --trials $(XPBD_TRIALS) --train-actions 60 --out src/medor_dynamics/config/xpbd_calibrated.yaml
-	$(VENV)/bin/medor-collect --out $(DYNAMICS_DATA) --categories Trousers Shirt Dress Skirt Jumpsuit --trajectories $(DYNAMICS_TRAJECTORIES) --length 5 --workers 2 --seed 3
-	$(VENV)/bin/medor-calibrate-xpbd --data $(DYNAMICS_DATA) --categories Dress Skirt Jumpsuit --trials $(XPBD_TRIALS) --train-actions 60 --update --out src/medor_dynamics/config/xpbd_calibrated.yaml
+	$(VENV)/bin/medor-collect --out $(XPBD_DATA) --categories $(XPBD_CATEGORIES) --trajectories $(XPBD_TRAJECTORIES) --length 5 --workers 2 --seed 0
+	$(VENV)/bin/medor-calibrate-xpbd --data $(XPBD_DATA) --categories Shirt Trousers --trials $(XPBD_TRIALS) --train-actions 60 --out src/medor_dynamics/config/xpbd_calibrated.yaml
+	$(VENV)/bin/medor-calibrate-xpbd --data $(XPBD_DATA) --categories Dress Skirt Jumpsuit --validation-fraction 0.2 --trials $(XPBD_TRIALS) --train-actions 60 --update --out src/medor_dynamics/config/xpbd_calibrated.yaml
 
 xpbd-ranking: $(XPBD_RANKING_DIR)/shirt-outcomes.npz
 	$(PY) bench/fit_xpbd_ranking.py --outcomes $< --trials $(XPBD_RANKING_TRIALS) --out $(XPBD_RANKING_DIR)/xpbd_ranking.yaml

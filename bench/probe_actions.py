@@ -161,6 +161,8 @@ def main() -> None:
     parser.add_argument("--candidates", type=int, default=40)
     parser.add_argument("--pick-strategies", nargs="+", default=list(PICK_STRATEGIES), choices=PICK_STRATEGIES)
     parser.add_argument("--distance", type=float, nargs=2, default=SamplerConfig.distance_range, metavar=("MIN", "MAX"))
+    parser.add_argument("--vertical", type=float, nargs=2, default=SamplerConfig.vertical_range, metavar=("MIN", "MAX"),
+                        help="the sampler's vertical_range: the place direction's vertical component (the lift)")
     parser.add_argument("--mujoco", nargs="*", default=[], metavar="NAME=VALUE")
     parser.add_argument("--regenerate", action="store_true", help="make the test states again under the overrides")
     parser.add_argument("--xpbd", metavar="PARAMS_FILE", help="also score XPBD's predictions of the candidates "
@@ -214,7 +216,7 @@ def main() -> None:
     with tqdm(total=len(args.pick_strategies) * len(args.indices), desc="states", unit="state") as bar:
         for strategy in args.pick_strategies:
             sampler = SamplerConfig(num_candidates=args.candidates, include_noop=False, pick_strategy=strategy,
-                                    distance_range=tuple(args.distance))
+                                    distance_range=tuple(args.distance), vertical_range=tuple(args.vertical))
             for index in args.indices:
                 rng = np.random.default_rng([args.seed, index])
                 # the drift depends on the start state only: measured with the first strategy's candidates
@@ -233,7 +235,7 @@ def main() -> None:
     print(f"{states[0].category}, states {args.indices}, {args.candidates} candidates each, mujoco {overrides or 'defaults'}"
           f"{f', actions jittered {args.jitter * 1000:g} mm' if args.jitter else ''}"
           f"{' (states regenerated)' if args.regenerate else ''}, "
-          f"distance {args.distance}; {time.perf_counter() - start:.0f} s")
+          f"distance {args.distance}, vertical {args.vertical}; {time.perf_counter() - start:.0f} s")
     print("start states: " + ", ".join(f"{i}: C_0/C_max {states[i].coverage_0 / states[i].coverage_max:.3f} "
                                        f"(C_max {states[i].coverage_max * 1e4:.0f} cm^2)" for i in args.indices))
     if drift:

@@ -43,6 +43,9 @@ class SamplerConfig:
     bbox_margin_px: float = 30.0
     margin_reference_width: int = 720
     distance_range: tuple[float, float] = (0.05, 0.2)  # m
+    # the place direction's vertical component before normalising (the horizontal ones: U(-0.5, 0.5));
+    # reference code: U(0, 0.5), the only source of lift
+    vertical_range: tuple[float, float] = (0.0, 0.5)
     workspace_half_extent: float = WORKSPACE_HALF_EXTENT_M  # places are clipped into the workspace
 
     def __post_init__(self) -> None:
@@ -97,7 +100,7 @@ def _world_rays(camera: PinholeCamera, uv: np.ndarray) -> np.ndarray:
 
 
 def _offsets(rng: np.random.Generator, n: int, config: SamplerConfig) -> np.ndarray:
-    direction = np.column_stack([rng.uniform(-0.5, 0.5, n), rng.uniform(-0.5, 0.5, n), rng.uniform(0.0, 0.5, n)])
+    direction = np.column_stack([rng.uniform(-0.5, 0.5, n), rng.uniform(-0.5, 0.5, n), rng.uniform(*config.vertical_range, n)])
     direction /= np.linalg.norm(direction, axis=1, keepdims=True).clip(1e-9)
     return direction * rng.uniform(*config.distance_range, size=(n, 1))
 
