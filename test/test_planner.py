@@ -48,6 +48,20 @@ def test_sampled_picks_are_visible_vertices_and_places_follow_the_reference_dist
     assert (moves[:, 0] > 0).mean() == pytest.approx(0.5, abs=0.1)
 
 
+def test_a_smaller_vertical_range_lifts_less_and_keeps_the_distance():
+    sheet = flat_sheet(9, 0.16)
+    rises = {}
+    for vertical in ((0.0, 0.5), (0.0, 0.1)):
+        config = SamplerConfig(num_candidates=300, include_noop=False, pick_strategy="bbox", vertical_range=vertical)
+        candidates = sample_actions(sheet, CAMERA, np.random.default_rng(0), config)
+        moves = candidates.places - candidates.picks
+        distance = np.linalg.norm(moves, axis=1)
+        assert distance.min() >= 0.05 - 1e-9 and distance.max() <= 0.2 + 1e-9
+        rises[vertical] = moves[:, 2] / distance  # the sine of the lift angle
+    assert rises[(0.0, 0.1)].mean() < 0.5 * rises[(0.0, 0.5)].mean()
+    assert (rises[(0.0, 0.1)] >= 0).all()
+
+
 def test_corner_picks_gather_at_the_corners_of_the_silhouette_and_stay_visible_vertices():
     sheet = flat_sheet(17, 0.16)
     visibility = np.ones(sheet.num_vertices, bool)
