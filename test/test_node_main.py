@@ -51,7 +51,11 @@ SIGNAL_AT_RANDOM_MOMENTS = textwrap.dedent("""
         if moment == "once_up":
             ARMED.append(timer)
         else:
-            timer.start()
+            try:
+                timer.start()
+            except KeyboardInterrupt:  # it landed in this harness, waiting for its timer thread to start
+                timer.join()  # (a loaded machine): before the node's life began, so not one of its moments
+                return run(delay)
         try:
             code = run_node(Node, "signalled", ["signalled"])
             timer.join()  # a KeyboardInterrupt landing after run_node returned fails the run too
