@@ -25,11 +25,13 @@ DYNAMICS_NOISE ?= 1e-3
 # are never used): collects the data (resumable) and runs the random search.
 # Under the bending springs: Shirt 40, Trousers 20, Dress, Skirt and Jumpsuit 12 trajectories each
 # (about 1-3 min a trajectory per worker: settling to rest and the spring forces; 120 and 60 on the
-# limp cloth before 2026-12-17); the three small sets hold out 2 of their 12 (--validation-fraction).
+# limp cloth before 2026-12-17); the three small sets hold out 2 of their 12 (--validation-fraction)
+# and get 20 search trials (40 for Shirt and Trousers).
 XPBD_DATA := data/collect-s0
 XPBD_CATEGORIES := Shirt Trousers Dress Skirt Jumpsuit
 XPBD_TRAJECTORIES ?= 40 20 12 12 12
 XPBD_TRIALS ?= 40
+XPBD_SMALL_TRIALS ?= 20
 
 # The ranking experiment of docs/planning.md: XPBD's parameters searched for the ranking of the
 # planner's own candidates rather than for vertex error (bench/fit_xpbd_ranking.py). 6 tuning states
@@ -101,7 +103,7 @@ dynamics-model: setup
 xpbd-calibration: setup
 	$(VENV)/bin/medor-collect --out $(XPBD_DATA) --categories $(XPBD_CATEGORIES) --trajectories $(XPBD_TRAJECTORIES) --length 5 --workers 2 --seed 0
 	$(VENV)/bin/medor-calibrate-xpbd --data $(XPBD_DATA) --categories Shirt Trousers --trials $(XPBD_TRIALS) --train-actions 60 --out src/medor_dynamics/config/xpbd_calibrated.yaml
-	$(VENV)/bin/medor-calibrate-xpbd --data $(XPBD_DATA) --categories Dress Skirt Jumpsuit --validation-fraction 0.2 --trials $(XPBD_TRIALS) --train-actions 60 --update --out src/medor_dynamics/config/xpbd_calibrated.yaml
+	$(VENV)/bin/medor-calibrate-xpbd --data $(XPBD_DATA) --categories Dress Skirt Jumpsuit --validation-fraction 0.2 --trials $(XPBD_SMALL_TRIALS) --train-actions 60 --update --out src/medor_dynamics/config/xpbd_calibrated.yaml
 
 xpbd-ranking: $(XPBD_RANKING_DIR)/shirt-outcomes.npz
 	$(PY) bench/fit_xpbd_ranking.py --outcomes $< --trials $(XPBD_RANKING_TRIALS) --out $(XPBD_RANKING_DIR)/xpbd_ranking.yaml

@@ -1,87 +1,11 @@
 # medor-calibrate-xpbd output: XPBD parameters per category, fitted to recorded simulator motion
 data:
 - data/collect-s0
-- data/collect-s3
-trials: 40
+trials: 20
 train_actions: 60
 min_gain: 0.05
 seed: 0
 categories:
-  Dress:
-    data:
-    - data/collect-s3
-    trials: 40
-    train_actions: 60
-    params:
-      friction: 0.01096511512142948
-      damping: 0.8790397417156363
-      bend_compliance: 0.02080850040160411
-      relaxation: 1.6229002145015796
-      iterations: 5
-    kept_defaults: false
-    best_trial_params:
-      friction: 0.01096511512142948
-      damping: 0.8790397417156363
-      bend_compliance: 0.02080850040160411
-      relaxation: 1.6229002145015796
-      iterations: 5
-    held_out_error_mm: 33.1
-    defaults_held_out_error_mm: 57.1
-    no_motion_held_out_mm: 41.1
-    held_out_actions: 10
-    train_error_mm: 38.9
-    defaults_train_error_mm: 59.1
-    search_s: 607.4
-  Skirt:
-    data:
-    - data/collect-s3
-    trials: 40
-    train_actions: 60
-    params:
-      friction: 0.1999403632287005
-      damping: 0.9604302149770005
-      bend_compliance: 0.020260047752795666
-      relaxation: 1.893245866769917
-      iterations: 5
-    kept_defaults: false
-    best_trial_params:
-      friction: 0.1999403632287005
-      damping: 0.9604302149770005
-      bend_compliance: 0.020260047752795666
-      relaxation: 1.893245866769917
-      iterations: 5
-    held_out_error_mm: 21.3
-    defaults_held_out_error_mm: 81.3
-    no_motion_held_out_mm: 50.0
-    held_out_actions: 10
-    train_error_mm: 35.8
-    defaults_train_error_mm: 48.6
-    search_s: 536.4
-  Jumpsuit:
-    data:
-    - data/collect-s3
-    trials: 40
-    train_actions: 60
-    params:
-      friction: 0.33833851167344253
-      damping: 0.9184190346129157
-      bend_compliance: 0.012525685290520075
-      relaxation: 1.5083125854402568
-      iterations: 8
-    kept_defaults: false
-    best_trial_params:
-      friction: 0.33833851167344253
-      damping: 0.9184190346129157
-      bend_compliance: 0.012525685290520075
-      relaxation: 1.5083125854402568
-      iterations: 8
-    held_out_error_mm: 33.7
-    defaults_held_out_error_mm: 40.0
-    no_motion_held_out_mm: 63.9
-    held_out_actions: 10
-    train_error_mm: 39.0
-    defaults_train_error_mm: 41.7
-    search_s: 842.6
   Shirt:
     data:
     - data/collect-s0
@@ -132,3 +56,81 @@ categories:
     train_error_mm: 32.0
     defaults_train_error_mm: 44.5
     search_s: 2154.7
+  Dress:
+    data:
+    - data/collect-s0
+    trials: 20
+    train_actions: 50
+    params:
+      friction: 0.13738868018360573
+      damping: 0.8725308997405112
+      bend_compliance: 0.016758806932866837
+      relaxation: 1.851142613400437
+      iterations: 8
+    kept_defaults: false
+    best_trial_params:
+      friction: 0.13738868018360573
+      damping: 0.8725308997405112
+      bend_compliance: 0.016758806932866837
+      relaxation: 1.851142613400437
+      iterations: 8
+    held_out_error_mm: 28.6
+    defaults_held_out_error_mm: 44.1
+    no_motion_held_out_mm: 85.8
+    held_out_actions: 10
+    held_out_trajectories: 2
+    train_error_mm: 29.9
+    defaults_train_error_mm: 40.4
+    search_s: 1191.6
+  Skirt:
+    data:
+    - data/collect-s0
+    trials: 20
+    train_actions: 50
+    params:
+      friction: 0.13738868018360573
+      damping: 0.8725308997405112
+      bend_compliance: 0.016758806932866837
+      relaxation: 1.851142613400437
+      iterations: 8
+    kept_defaults: false
+    best_trial_params:
+      friction: 0.13738868018360573
+      damping: 0.8725308997405112
+      bend_compliance: 0.016758806932866837
+      relaxation: 1.851142613400437
+      iterations: 8
+    held_out_error_mm: 33.6
+    defaults_held_out_error_mm: 48.7
+    no_motion_held_out_mm: 90.2
+    held_out_actions: 10
+    held_out_trajectories: 2
+    train_error_mm: 34.4
+    defaults_train_error_mm: 64.1
+    search_s: 949.4
+  Jumpsuit:
+    data:
+    - data/collect-s0
+    trials: 20
+    train_actions: 50
+    params:
+      friction: 0.5083125854402569
+      damping: 0.8776020554597089
+      bend_compliance: 0.01941821218709417
+      relaxation: 1.0102034464892684
+      iterations: 8
+    kept_defaults: false
+    best_trial_params:
+      friction: 0.5083125854402569
+      damping: 0.8776020554597089
+      bend_compliance: 0.01941821218709417
+      relaxation: 1.0102034464892684
+      iterations: 8
+    held_out_error_mm: 27.8
+    defaults_held_out_error_mm: 32.0
+    no_motion_held_out_mm: 55.8
+    held_out_actions: 10
+    held_out_trajectories: 2
+    train_error_mm: 36.5
+    defaults_train_error_mm: 44.6
+    search_s: 1324.3
