@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from medor_core.metrics import projected_area  # noqa: E402
-from medor_core.topology import unique_edges  # noqa: E402
+from medor_core.topology import edge_lengths, unique_edges  # noqa: E402
 from medor_core.types import EpisodeRequest  # noqa: E402
 from medor_dynamics.predictor import make_model  # noqa: E402
 from medor_dynamics.rollout import RolloutConfig, rollout  # noqa: E402
@@ -88,11 +88,7 @@ def main() -> None:
                                 squeeze=False)
     area_0 = projected_area(planning.positions, planning.faces)
     edges = unique_edges(planning.faces)
-    rest_lengths = np.linalg.norm(planning.rest_positions[edges[:, 0]] - planning.rest_positions[edges[:, 1]], axis=1)
-
-    def stretch(positions: np.ndarray) -> np.ndarray:
-        return np.linalg.norm(positions[edges[:, 0]] - positions[edges[:, 1]], axis=1) / rest_lengths
-
+    rest_lengths = edge_lengths(planning.rest_positions, edges)
     for row, c in enumerate(chosen):
         pick, place = candidates.picks[c], candidates.places[c]
         world.load(session.garment, full.positions)
@@ -104,15 +100,13 @@ def main() -> None:
         error = np.linalg.norm(simulated - predicted[row], axis=2).mean(axis=1)
         end_of_pull = config.pull_steps
         print(f"candidate {c}: pick {np.round(pick, 3).tolist()} place {np.round(place, 3).tolist()}")
-        for name, frames in (("simulator", simulated), (args.model, predicted[row])):
+        for half, (name, frames) in enumerate((("simulator", simulated), (args.model, predicted[row]))):
             area = projected_area(frames[-1], planning.faces)
             above = (frames[end_of_pull, :, 2] > place[2] + 0.005).mean()
-            held = stretch(frames[end_of_pull])
+            held = edge_lengths(frames[end_of_pull], edges) / rest_lengths
             print(f"  {name}: area {1e4 * (area - area_0):+.0f} cm^2, {above:.0%} of the vertices above the picker "
                   f"at the end of the pull, lowest vertex then {100 * frames[end_of_pull, :, 2].min():.1f} cm, "
                   f"edge length / rest then mean {held.mean():.3f} largest {held.max():.2f}")
-        print("  mean vertex error by step (mm): " + " ".join(f"{1000 * e:.0f}" for e in error))
-        for half, (name, frames) in enumerate((("simulator", simulated), (args.model, predicted[row]))):
             line = axes[2 * row + half]
             for column, step in enumerate(steps):
                 along, across = along_pull(frames[step], pick, place)
@@ -131,6 +125,7 @@ def main() -> None:
             ax.set_ylim(-0.45, 0.45)
             ax.set_aspect("equal")
             ax.set_title(f"{name}, final from above (candidate {c})", fontsize=8)
+        print("  mean vertex error by step (mm): " + " ".join(f"{1000 * e:.0f}" for e in error))
     world.close()
     session.close()
     figure.tight_layout()
