@@ -53,9 +53,29 @@ def test_an_interaction_block_is_the_mlp_of_the_concatenated_edge_input():
     expected_edges = edges + block.edge_mlp(torch.cat([edges, nodes[senders], nodes[receivers]], dim=1))
     aggregated = torch.zeros_like(nodes).index_add_(0, receivers, expected_edges)
     expected_nodes = nodes + block.node_mlp(torch.cat([nodes, aggregated], dim=1))
-    got_nodes, got_edges = block(nodes, edges, edge_index(senders, receivers, 13))
+    got_nodes, got_edges, latent = block(nodes, edges, edge_index(senders, receivers, 13))
     torch.testing.assert_close(got_edges, expected_edges)
     torch.testing.assert_close(got_nodes, expected_nodes)
+    assert latent is None
+
+
+def test_the_global_latent_joins_each_graph_s_nodes_and_only_its_own(mesh):
+    """A pull at one node reaches every node of its graph within one forward pass with the global
+    latent (2 message-passing steps reach only 2 hops without it), and never another graph."""
+    torch.manual_seed(0)
+    far_change = {}
+    for name in ("tiny", "tiny-global"):
+        model = GnnDynamics(CONFIGS[name]).eval()
+        _, constants, history = batch_inputs(model, mesh, k=2)
+        picked = torch.tensor([0, 0])
+        base = model(model.features(history, picked, constants)).reshape(2, -1, 3)
+        pulled = history.clone()
+        pulled[0, -1, 0] += torch.tensor([0.05, 0.0, 0.02])  # candidate 0's picked node moves
+        after = model(model.features(pulled, picked, constants)).reshape(2, -1, 3)
+        far = (torch.as_tensor(mesh.positions) - torch.as_tensor(mesh.positions[0])).norm(dim=1) > 0.2
+        assert torch.equal(after[1], base[1]), f"{name}: candidate 1 saw candidate 0's pull"
+        far_change[name] = (after[0, far] - base[0, far]).abs().amax().item()
+    assert far_change["tiny"] == 0.0 and far_change["tiny-global"] > 0.0
 
 
 def test_rollout_steps_run_the_trained_network_in_float32_and_close_to_it_in_bfloat16(mesh):
@@ -143,6 +163,17 @@ def test_full_config_is_the_papers():
     config = CONFIGS["full"]
     assert (config.hidden, config.mlp_layers, config.message_passing_steps, config.history) == (128, 3, 10, 5)
     assert config.collision_radius == pytest.approx(0.036) and config.dt == pytest.approx(0.05)
+
+
+@pytest.mark.parametrize("name", ["tiny", "tiny-global"])
+def test_checkpoint_round_trip_keeps_the_config(tmp_path, mesh, name):
+    model = GnnDynamics(CONFIGS[name])
+    save_checkpoint(tmp_path / "m.pt", model)
+    loaded = load_checkpoint(tmp_path / "m.pt")
+    assert loaded.config == CONFIGS[name]
+    _, constants, history = batch_inputs(model, mesh)
+    inputs = model.features(history, torch.tensor([0, 1, 2]), constants)
+    torch.testing.assert_close(loaded(inputs), model.eval()(inputs))
 
 
 def test_checkpoint_round_trip_with_weights_only(tmp_path, mesh):

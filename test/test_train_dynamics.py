@@ -153,3 +153,20 @@ def test_a_tiny_training_run_with_the_multi_step_loss(dataset, tmp_path):
     with pytest.raises(ValueError, match="rollout_steps"):  # longer than a recorded action
         train(dataset, tmp_path / "long", TrainConfig(**{**config.__dict__, "rollout_steps": 50}), progress=False,
               xpbd=False)
+
+
+def test_the_command_trains_the_global_latent_model_in_float32(dataset, tmp_path):
+    from medor_dynamics.train import main
+
+    assert main(["--data", str(dataset), "--out", str(tmp_path), "--model", "tiny-global", "--epochs", "2",
+                 "--batches-per-epoch", "6", "--batch-size", "8", "--learning-rate", "1e-3", "--float32"]) == 0
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["config"]["autocast_bf16"] is False and metrics["config"]["model"] == "tiny-global"
+    assert len(metrics["epochs"]) == 2 and all(e["val_error_m"] > 0 for e in metrics["epochs"])
+    assert load_checkpoint(tmp_path / "model.pt").config.global_latent
+
+
+def test_bfloat16_autocast_is_on_by_default_only_where_the_cpu_has_it():
+    from medor_dynamics.train import native_bfloat16
+
+    assert TrainConfig().autocast_bf16 == native_bfloat16() and isinstance(native_bfloat16(), bool)

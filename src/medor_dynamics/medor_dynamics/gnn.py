@@ -5,7 +5,11 @@ Edges: displacement sender - receiver (3), its norm (1), deviation from the rest
 collision edges), edge type one-hot (mesh, collision). Encoders and decoder are MLPs with
 ``mlp_layers`` hidden layers of ``hidden`` units (paper: 3 x 128); the processor is
 ``message_passing_steps`` (paper: 10) interaction blocks with residual node and edge updates and
-sum aggregation. The decoder predicts each node's acceleration; integration is semi-implicit Euler
+sum aggregation. With ``global_latent`` each graph (candidate) also carries one latent vector, the
+global attribute of Battaglia et al.'s GN block: started from the mean and max of the encoded
+nodes, fed to every node update and updated from the new nodes in every block, so a pull reaches
+the whole garment within one model step (5 message-passing steps on the 2.5 cm planning mesh reach
+12.5 cm; a stiff crumpled garment is lifted whole). The decoder predicts each node's acceleration; integration is semi-implicit Euler
 over ``dt`` = 0.05 s (``integrate``; training's targets come from its inverse, ``acceleration_of``),
 and the picked node follows the picker kinematically (Algorithm 1). The feature layout is the
 model's own (``features``): training builds its inputs with it, never by patching columns.
@@ -45,6 +49,9 @@ class GnnConfig:
     # rest then drifted 10-15 cm in one direction whatever the pick, measured). Checkpoints without
     # the field predate it and load with False.
     picker_moves_first: bool = True
+    # one latent per graph, fed to every node update (see the module docstring); checkpoints without
+    # the field predate it and load with False
+    global_latent: bool = False
 
     @property
     def node_features(self) -> int:
@@ -57,7 +64,10 @@ CONFIGS = {
     "full": GnnConfig(),
     # trainable and usable for planning on a 2-core CPU (the model shipped under models/)
     "cpu": GnnConfig(hidden=64, mlp_layers=2, message_passing_steps=5),
+    # the `cpu` sizes with the global latent: a pull seen garment-wide within one step
+    "cpu-global": GnnConfig(hidden=64, mlp_layers=2, message_passing_steps=5, global_latent=True),
     "tiny": GnnConfig(hidden=16, mlp_layers=1, message_passing_steps=2, history=2),
+    "tiny-global": GnnConfig(hidden=16, mlp_layers=1, message_passing_steps=2, history=2, global_latent=True),
 }
 
 
@@ -98,10 +108,15 @@ class InteractionBlock(nn.Module):
         super().__init__()
         h = config.hidden
         self.edge_mlp = mlp(3 * h, h, h, config.mlp_layers)
-        self.node_mlp = mlp(2 * h, h, h, config.mlp_layers)
+        self.node_mlp = mlp((3 if config.global_latent else 2) * h, h, h, config.mlp_layers)
+        self.global_mlp = mlp(3 * h, h, h, config.mlp_layers) if config.global_latent else None
 
-    def forward(self, nodes: torch.Tensor, edges: torch.Tensor, index: "EdgeIndex"):
-        """edge_mlp([edge, sender, receiver]) and node_mlp([node, sum of incoming edges]), residual.
+    def forward(self, nodes: torch.Tensor, edges: torch.Tensor, index: "EdgeIndex",
+                latent: torch.Tensor | None = None):
+        """edge_mlp([edge, sender, receiver]) and node_mlp([node, sum of incoming edges]), residual;
+        with a (K, h) global ``latent`` of the K graphs (equal node counts), node_mlp([node, sum,
+        its graph's latent]) and then latent + global_mlp([latent, mean, max of its new nodes]).
+        Returns (nodes, edges, latent).
 
         The edge MLP's first layer is applied by parts: its sender and receiver columns multiply the
         (K N) node latents once, and each edge sums the two products it needs with one
@@ -117,8 +132,18 @@ class InteractionBlock(nn.Module):
         hidden = nn.functional.linear(edges, w_edge, first.bias) + endpoints
         edges = edges + self.edge_mlp[1:](hidden)
         aggregated = nn.functional.embedding_bag(index.by_receiver, edges, index.receiver_starts, mode="sum")
-        nodes = nodes + self.node_mlp(torch.cat([nodes, aggregated], dim=1))
-        return nodes, edges
+        if latent is None:
+            return nodes + self.node_mlp(torch.cat([nodes, aggregated], dim=1)), edges, None
+        k = latent.shape[0]
+        broadcast = latent.repeat_interleave(nodes.shape[0] // k, dim=0)
+        nodes = nodes + self.node_mlp(torch.cat([nodes, aggregated, broadcast], dim=1))
+        return nodes, edges, latent + self.global_mlp(torch.cat([latent, *pooled(nodes, k)], dim=1))
+
+
+def pooled(nodes: torch.Tensor, graphs: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(K, h) mean and max of the (K N, h) node latents of K graphs of N nodes each."""
+    per_graph = nodes.reshape(graphs, -1, nodes.shape[1])
+    return per_graph.mean(dim=1), per_graph.amax(dim=1)
 
 
 @dataclass(frozen=True, eq=False)
@@ -148,12 +173,13 @@ def edge_index(senders: torch.Tensor, receivers: torch.Tensor, num_nodes: int) -
 @dataclass(frozen=True, eq=False)
 class GraphInputs:
     """Features of one batch: nodes (K N, node_features), edges (E, edge_features), senders and
-    receivers (E,) into the K N nodes."""
+    receivers (E,) into the K N nodes; graphs: K, the number of graphs (N nodes each)."""
 
     nodes: torch.Tensor
     edges: torch.Tensor
     senders: torch.Tensor
     receivers: torch.Tensor
+    graphs: int = 1
 
 
 class GnnDynamics(nn.Module):
@@ -164,6 +190,7 @@ class GnnDynamics(nn.Module):
         self.node_encoder = mlp(config.node_features, h, h, config.mlp_layers)
         self.edge_encoder = mlp(config.edge_features, h, h, config.mlp_layers)
         self.processor = nn.ModuleList(InteractionBlock(config) for _ in range(config.message_passing_steps))
+        self.global_encoder = mlp(2 * h, h, h, config.mlp_layers) if config.global_latent else None
         self.decoder = mlp(h, h, 3, config.mlp_layers, layer_norm=False)
         self.node_normalizer = Normalizer(config.node_features)
         self.edge_normalizer = Normalizer(config.edge_features)
@@ -222,7 +249,7 @@ class GnnDynamics(nn.Module):
         dtype = constants["dtype"]
         normalized = self.inference_network(dtype)(
             self.node_normalizer(inputs.nodes).to(dtype), self.edge_normalizer(inputs.edges).to(dtype),
-            inputs.senders, inputs.receivers)
+            inputs.senders, inputs.receivers, inputs.graphs)
         acceleration = self.output_normalizer.inverse(normalized.float()).reshape(k, n, 3).to(history.dtype)
         positions = self.integrate(history, acceleration)
         if picker is not None:
@@ -291,21 +318,25 @@ class GnnDynamics(nn.Module):
         edge_type[:len(mesh_s), 0] = 1.0
         edge_type[len(mesh_s):, 1] = 1.0
         edges = torch.cat([displacement, norm, deviation, edge_type], dim=1)
-        return GraphInputs(nodes=nodes, edges=edges, senders=senders, receivers=receivers)
+        return GraphInputs(nodes=nodes, edges=edges, senders=senders, receivers=receivers, graphs=k)
 
     def forward(self, inputs: GraphInputs) -> torch.Tensor:
         """Normalised acceleration (K N, 3) of a batch of raw features."""
         return self.network(self.node_normalizer(inputs.nodes), self.edge_normalizer(inputs.edges),
-                            inputs.senders, inputs.receivers)
+                            inputs.senders, inputs.receivers, inputs.graphs)
 
     def network(self, nodes: torch.Tensor, edges: torch.Tensor, senders: torch.Tensor,
-                receivers: torch.Tensor) -> torch.Tensor:
+                receivers: torch.Tensor, graphs: int = 1) -> torch.Tensor:
         """Encode-process-decode of normalised features: nodes (K N, node_features), edges (E,
-        edge_features), senders and receivers (E,) -> normalised acceleration (K N, 3)."""
+        edge_features), senders and receivers (E,) -> normalised acceleration (K N, 3). graphs: K
+        (only the global latent needs it)."""
         index = edge_index(senders, receivers, nodes.shape[0])
         nodes, edges = self.node_encoder(nodes), self.edge_encoder(edges)
+        latent = torch.cat(pooled(nodes, graphs), dim=1) if self.config.global_latent else None
+        if latent is not None:
+            latent = self.global_encoder(latent)
         for block in self.processor:
-            nodes, edges = block(nodes, edges, index)
+            nodes, edges, latent = block(nodes, edges, index, latent)
         return self.decoder(nodes)
 
 

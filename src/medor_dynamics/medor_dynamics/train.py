@@ -14,7 +14,9 @@ recorded motion rolled forward on the model's own predictions, every step's erro
 gradient clipped to ``max_grad_norm``). A sub-batch holds samples of one trajectory (one mesh, so one disjoint graph); a
 batch is ``trajectories_per_batch`` such sub-batches (their losses averaged), each turned about the
 vertical by a random angle (``yaw_augmentation``); the network's forward runs in bfloat16 autocast
-unless ``autocast_bf16`` is off (CPU matrix products are 4-5x faster in bfloat16). Adam (paper: lr
+where the CPU multiplies bfloat16 natively (``native_bfloat16``: there its matrix products are 4-5x
+faster; elsewhere bfloat16 is emulated and a batch took 8x as long as in float32, measured on an
+AVX2-only AMD EPYC). Adam (paper: lr
 1e-4, batch 16), ReduceLROnPlateau on the validation error (VCD: factor 0.8, patience 3).
 
 Data: one or several ``medor-collect`` directories, any categories (the paper trains one model for
@@ -41,7 +43,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +55,13 @@ from medor_core.types import ClothMesh
 from medor_dynamics.gnn import CONFIGS, GnnDynamics, save_checkpoint
 from medor_dynamics.graph import mesh_graph
 from medor_dynamics.rollout import RolloutConfig, rollout
+
+
+def native_bfloat16() -> bool:
+    """Whether this CPU has bfloat16 matrix instructions (AVX512-BF16 or AMX), so that autocast to
+    bfloat16 speeds training up instead of emulating it."""
+    checks = (getattr(torch.cpu, "_is_avx512_bf16_supported", None), getattr(torch.cpu, "_is_amx_tile_supported", None))
+    return any(check is not None and check() for check in checks)
 
 
 @dataclass(frozen=True)
@@ -67,8 +76,9 @@ class TrainConfig:
     max_normalizer_batches: int = 200
     batches_per_epoch: int = 0  # 0: as many batches as a pass over every training sample takes
     # the network's forward in bfloat16 autocast (features, loss and weights stay float32): 1.5x
-    # faster per batch on the 2-core CPU, the same losses over the first 60 batches (measured)
-    autocast_bf16: bool = True
+    # faster per batch on a 2-core CPU with AMX, the same losses over the first 60 batches; 8x slower
+    # on an AVX2-only one (both measured), so the default follows the CPU
+    autocast_bf16: bool = field(default_factory=native_bfloat16)
     # a batch's samples come from this many trajectories (a graph each, the losses averaged): batches of
     # one trajectory share one pull direction, and the network chased their mean (a rollout from rest
     # drifted 10 cm the same way whatever the pick; measured)
@@ -480,7 +490,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="batches between validations (0: one pass over the training samples)")
     parser.add_argument("--seed", type=int, default=defaults.seed)
     parser.add_argument("--threads", type=int, default=1, help="torch threads per process")
-    parser.add_argument("--float32", action="store_true", help="no bfloat16 autocast of the network's forward")
+    precision = parser.add_mutually_exclusive_group()
+    precision.add_argument("--float32", action="store_true", help="no bfloat16 autocast of the network's forward "
+                           "(default: autocast only where the CPU has bfloat16 instructions)")
+    precision.add_argument("--bfloat16", action="store_true", help="bfloat16 autocast even where it is emulated")
     parser.add_argument("--trajectories-per-batch", type=int, default=defaults.trajectories_per_batch)
     parser.add_argument("--no-yaw-augmentation", action="store_true")
     parser.add_argument("--rollout-steps", type=int, default=defaults.rollout_steps,
@@ -492,9 +505,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="clip the gradient norm (0: off)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
+    autocast_bf16 = args.bfloat16 or (not args.float32 and native_bfloat16())
     config = TrainConfig(model=args.model, epochs=args.epochs, batch_size=args.batch_size,
                          learning_rate=args.learning_rate, noise_std=args.noise_std, seed=args.seed,
-                         batches_per_epoch=args.batches_per_epoch, autocast_bf16=not args.float32,
+                         batches_per_epoch=args.batches_per_epoch, autocast_bf16=autocast_bf16,
                          trajectories_per_batch=args.trajectories_per_batch,
                          yaw_augmentation=not args.no_yaw_augmentation, rollout_steps=args.rollout_steps,
                          rollout_weight=args.rollout_weight, rollout_windows=args.rollout_windows,
