@@ -170,3 +170,17 @@ def test_bfloat16_autocast_is_on_by_default_only_where_the_cpu_has_it():
     from medor_dynamics.train import native_bfloat16
 
     assert TrainConfig().autocast_bf16 == native_bfloat16() and isinstance(native_bfloat16(), bool)
+
+
+def test_with_a_moving_average_the_shipped_weights_are_the_average_and_a_run_resumes_it(dataset, tmp_path):
+    config = TrainConfig(model="tiny", epochs=1, learning_rate=1e-3, batch_size=8, batches_per_epoch=5,
+                         ema_decay=0.9)
+    first = train(dataset, tmp_path, config, progress=False, xpbd=False)
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    shipped = load_checkpoint(tmp_path / "model.pt").state_dict()  # the only epoch is the best
+    assert all(torch.equal(shipped[k], state["averaged"][f"module.{k}"]) for k in shipped)
+    assert any(not torch.equal(shipped[k], state["state_dict"][k]) for k in shipped), "the average, not the weights"
+    more = train(dataset, tmp_path, TrainConfig(**{**config.__dict__, "epochs": 2}), progress=False, xpbd=False)
+    assert more[:1] == first and len(more) == 2
+    resumed = torch.load(tmp_path / "checkpoint.pt", weights_only=True)["averaged"]
+    assert int(resumed["n_averaged"]) == 10  # 5 batches an epoch, counted on across the restart

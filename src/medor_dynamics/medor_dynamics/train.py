@@ -11,7 +11,8 @@ learns to undo the velocity error and not the position's. The acceleration targe
 own ``acceleration_of`` (the inverse of the integrator it rolls out with) and the inputs its own
 ``features``. With ``rollout_steps``, a multi-step loss is added (``rollout_loss``): windows of
 recorded motion rolled forward on the model's own predictions, every step's error scored (the
-gradient clipped to ``max_grad_norm``). A sub-batch holds samples of one trajectory (one mesh, so one disjoint graph); a
+gradient clipped to ``max_grad_norm``). With ``ema_decay``, validation, model selection and
+``model.pt`` use an exponential moving average of the weights (``torch.optim.swa_utils``). A sub-batch holds samples of one trajectory (one mesh, so one disjoint graph); a
 batch is ``trajectories_per_batch`` such sub-batches (their losses averaged), each turned about the
 vertical by a random angle (``yaw_augmentation``); the network's forward runs in bfloat16 autocast
 where the CPU multiplies bfloat16 natively (``native_bfloat16``: there its matrix products are 4-5x
@@ -93,6 +94,10 @@ class TrainConfig:
     rollout_weight: float = 1.0
     rollout_windows: int = 4
     max_grad_norm: float = 0.0  # clip the gradient's norm to this (0: no clipping)
+    # validate and ship an exponential moving average of the weights with this decay per batch (0:
+    # the weights themselves): the held-out rollout error of the raw weights swung between 52 and 95
+    # mm from one epoch to the next while the one-step loss fell steadily (measured, docs/dynamics.md)
+    ema_decay: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -380,8 +385,8 @@ def train(data, out: str | Path, config: TrainConfig, progress: bool = True, xpb
     graphs = [mesh_graph(r.faces, r.rest) for r in training]
     metrics: list[dict] = []
     checkpoint_path = out / "checkpoint.pt"
-    if checkpoint_path.exists():
-        state = torch.load(checkpoint_path, weights_only=True)
+    state = torch.load(checkpoint_path, weights_only=True) if checkpoint_path.exists() else None
+    if state is not None:
         model.load_state_dict(state["state_dict"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
@@ -390,6 +395,13 @@ def train(data, out: str | Path, config: TrainConfig, progress: bool = True, xpb
     else:
         fit_normalizers(model, training, graphs, config, np.random.default_rng(config.seed))
         baselines = {}
+    # the averaged weights start as a copy of the model (also when a run without them is resumed)
+    averaged = (torch.optim.swa_utils.AveragedModel(
+        model, multi_avg_fn=torch.optim.swa_utils.get_ema_multi_avg_fn(config.ema_decay), use_buffers=True)
+        if config.ema_decay > 0 else None)
+    if averaged is not None and state is not None and "averaged" in state:
+        averaged.load_state_dict(state["averaged"])
+    evaluated = averaged.module if averaged is not None else model
     if xpbd and "xpbd" not in baselines and rank == 0:
         baselines["xpbd"] = xpbd_baseline(validation)
         if progress:
@@ -440,11 +452,13 @@ def train(data, out: str | Path, config: TrainConfig, progress: bool = True, xpb
                         torch.distributed.all_reduce(parameter.grad)
                         parameter.grad /= world
             optimizer.step()
+            if averaged is not None:
+                averaged.update_parameters(model)
             losses.append(loss.item())
             if multi:
                 rollout_losses.append(multi_step.item())
             bar.set_postfix(loss=f"{np.mean(losses):.4f}")
-        by_category = validation_by_category(model, validation)
+        by_category = validation_by_category(evaluated, validation)
         val_error, still = overall(by_category), overall(by_category, "no_motion_m")
         scheduler.step(val_error)
         metrics.append({"epoch": epoch + 1, "train_loss": float(np.mean(losses)),
@@ -454,12 +468,13 @@ def train(data, out: str | Path, config: TrainConfig, progress: bool = True, xpb
                         "val_error_by_category_m": {c: v["error_m"] for c, v in by_category.items()},
                         "lr": optimizer.param_groups[0]["lr"], "time": time.time()})
         if rank == 0:
-            save_checkpoint(checkpoint_path, model, {"optimizer": optimizer.state_dict(),
-                                                     "scheduler": scheduler.state_dict(),
-                                                     "history": json.dumps(metrics),
-                                                     "baselines": json.dumps(baselines)})
+            extra = {"optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                     "history": json.dumps(metrics), "baselines": json.dumps(baselines)}
+            if averaged is not None:
+                extra["averaged"] = averaged.state_dict()
+            save_checkpoint(checkpoint_path, model, extra)
             if val_error <= min(m["val_error_m"] for m in metrics):  # model.pt: the best validation epoch
-                save_checkpoint(out / "model.pt", model)
+                save_checkpoint(out / "model.pt", evaluated)
             tmp = out / ".metrics.json.tmp"
             tmp.write_text(json.dumps({"config": config.__dict__, "data": as_directories(data),
                                        "baselines": baselines, "epochs": metrics}, indent=1))
@@ -503,6 +518,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="multi-step windows per batch")
     parser.add_argument("--max-grad-norm", type=float, default=defaults.max_grad_norm,
                         help="clip the gradient norm (0: off)")
+    parser.add_argument("--ema-decay", type=float, default=defaults.ema_decay,
+                        help="validate and ship a moving average of the weights with this decay per batch (0: off)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     autocast_bf16 = args.bfloat16 or (not args.float32 and native_bfloat16())
@@ -512,7 +529,7 @@ def main(argv: list[str] | None = None) -> int:
                          trajectories_per_batch=args.trajectories_per_batch,
                          yaw_augmentation=not args.no_yaw_augmentation, rollout_steps=args.rollout_steps,
                          rollout_weight=args.rollout_weight, rollout_windows=args.rollout_windows,
-                         max_grad_norm=args.max_grad_norm)
+                         max_grad_norm=args.max_grad_norm, ema_decay=args.ema_decay)
     train(args.data, args.out, config)
     return 0
 
