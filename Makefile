@@ -11,14 +11,16 @@ PKG_METADATA := $(foreach p,$(PYTHON_PACKAGES),src/$(p)/setup.py src/$(p)/setup.
 export OMP_NUM_THREADS ?= 1
 
 # The CPU-sized GNN dynamics model shipped under models/ (see models/gnn_cpu.md): one model for
-# every category, trained on the XPBD calibration's data (Shirt, Trousers; seed 0) and 24
-# trajectories of each of the five categories (seed 3: garments 3 000 000 + i, never evaluated on);
-# regenerates the data and retrains from scratch (resumable: rerun after an interruption).
-DYNAMICS_DATA := data/collect-s3
+# every category (`cpu-global`: the `cpu` sizes with a global latent per garment), trained on the
+# XPBD calibration's data under the bending springs (data/collect-s0: five categories, seed 0);
+# collects the data if missing (resumable) and retrains from scratch (resumable: rerun after an
+# interruption). 15 epochs of 300 batches (about 55 min on one thread); model.pt is the epoch with
+# the lowest held-out error (epoch 11 in the shipped run). DYNAMICS_TEST_DATA: 2 trajectories per
+# category of seed 7 (garments never trained or selected on), the test set of the model card.
 DYNAMICS_RUN := runs/dynamics-cpu
-DYNAMICS_TRAJECTORIES ?= 24
-DYNAMICS_EPOCHS ?= 30
+DYNAMICS_EPOCHS ?= 15
 DYNAMICS_NOISE ?= 1e-3
+DYNAMICS_TEST_DATA := data/collect-s7
 
 # Per-category XPBD parameters (src/medor_dynamics/config/xpbd_calibrated.yaml), fitted to recorded
 # simulator motion of training garments (seed 0, all five categories; the evaluation's test garments
@@ -96,9 +98,10 @@ test: setup
 
 dynamics-model: setup
 	$(VENV)/bin/medor-collect --out $(XPBD_DATA) --categories $(XPBD_CATEGORIES) --trajectories $(XPBD_TRAJECTORIES) --length 5 --workers 2 --seed 0
-	$(VENV)/bin/medor-collect --out $(DYNAMICS_DATA) --categories Trousers Shirt Dress Skirt Jumpsuit --trajectories $(DYNAMICS_TRAJECTORIES) --length 5 --workers 2 --seed 3
-	$(VENV)/bin/medor-train-dynamics --data $(XPBD_DATA) $(DYNAMICS_DATA) --out $(DYNAMICS_RUN) --model cpu --epochs $(DYNAMICS_EPOCHS) --batches-per-epoch 400 --learning-rate 3e-4 --noise-std $(DYNAMICS_NOISE) --seed 0 --threads 1
+	$(VENV)/bin/medor-train-dynamics --data $(XPBD_DATA) --out $(DYNAMICS_RUN) --model cpu-global --epochs $(DYNAMICS_EPOCHS) --batches-per-epoch 300 --learning-rate 3e-4 --noise-std $(DYNAMICS_NOISE) --seed 0 --threads 1 --float32
 	mkdir -p models && cp $(DYNAMICS_RUN)/model.pt models/gnn_cpu.pt && cp $(DYNAMICS_RUN)/metrics.json models/gnn_cpu_metrics.json && cp $(DYNAMICS_RUN)/loss.png models/gnn_cpu_loss.png
+	$(VENV)/bin/medor-collect --out $(DYNAMICS_TEST_DATA) --categories $(XPBD_CATEGORIES) --trajectories 2 --length 5 --workers 2 --seed 7
+	$(PY) bench/bench_dynamics.py --skip-speed --all-trajectories --data $(DYNAMICS_TEST_DATA) --checkpoint models/gnn_cpu.pt --xpbd-params-file xpbd_calibrated.yaml
 
 xpbd-calibration: setup
 	$(VENV)/bin/medor-collect --out $(XPBD_DATA) --categories $(XPBD_CATEGORIES) --trajectories $(XPBD_TRAJECTORIES) --length 5 --workers 2 --seed 0

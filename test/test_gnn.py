@@ -219,8 +219,7 @@ def test_the_shipped_cpu_model_loads_and_predicts(mesh):
     from conftest import REPO_ROOT
 
     model = load_checkpoint(REPO_ROOT / "models" / "gnn_cpu.pt")
-    # trained before picker_moves_first, so it loads with the convention it was trained with
-    assert model.config == dataclasses.replace(CONFIGS["cpu"], picker_moves_first=False)
+    assert model.config == CONFIGS["cpu-global"]  # models/gnn_cpu.md
     final = rollout(model, mesh, mesh.positions[:2], mesh.positions[:2] + 0.03,
                     config=RolloutConfig(pull_steps=2, settle_steps=1))
     assert final.shape == (2, mesh.num_vertices, 3) and np.isfinite(final).all()
