@@ -12,13 +12,13 @@ own ``acceleration_of`` (the inverse of the integrator it rolls out with) and th
 ``features``. With ``rollout_steps``, a multi-step loss is added (``rollout_loss``): windows of
 recorded motion rolled forward on the model's own predictions, every step's error scored (the
 gradient clipped to ``max_grad_norm``). With ``ema_decay``, validation, model selection and
-``model.pt`` use an exponential moving average of the weights (``torch.optim.swa_utils``). A sub-batch holds samples of one trajectory (one mesh, so one disjoint graph); a
-batch is ``trajectories_per_batch`` such sub-batches (their losses averaged), each turned about the
-vertical by a random angle (``yaw_augmentation``); the network's forward runs in bfloat16 autocast
-where the CPU multiplies bfloat16 natively (``native_bfloat16``: there its matrix products are 4-5x
-faster; elsewhere bfloat16 is emulated and a batch took 8x as long as in float32, measured on an
-AVX2-only AMD EPYC). Adam (paper: lr
-1e-4, batch 16), ReduceLROnPlateau on the validation error (VCD: factor 0.8, patience 3).
+``model.pt`` use an exponential moving average of the weights (``torch.optim.swa_utils``). A
+sub-batch holds samples of one trajectory (one mesh, so one disjoint graph); a batch is
+``trajectories_per_batch`` such sub-batches (their losses averaged), each turned about the vertical
+by a random angle (``yaw_augmentation``); the network's forward runs in bfloat16 autocast where the
+CPU multiplies bfloat16 natively (``native_bfloat16``: there its matrix products are 4-5x faster;
+elsewhere bfloat16 is emulated and a batch took 8x as long as in float32, measured on an AVX2-only
+AMD EPYC). Adam (paper: lr 1e-4, batch 16), ReduceLROnPlateau on the validation error (VCD: factor 0.8, patience 3).
 
 Data: one or several ``medor-collect`` directories, any categories (the paper trains one model for
 all). Held out: the first ``validation_fraction`` of each category's trajectories in each directory
@@ -61,7 +61,8 @@ from medor_dynamics.rollout import RolloutConfig, rollout
 def native_bfloat16() -> bool:
     """Whether this CPU has bfloat16 matrix instructions (AVX512-BF16 or AMX), so that autocast to
     bfloat16 speeds training up instead of emulating it."""
-    checks = (getattr(torch.cpu, "_is_avx512_bf16_supported", None), getattr(torch.cpu, "_is_amx_tile_supported", None))
+    checks = (getattr(torch.cpu, "_is_avx512_bf16_supported", None),  # private but long-standing; absent: False
+              getattr(torch.cpu, "_is_amx_tile_supported", None))
     return any(check is not None and check() for check in checks)
 
 
