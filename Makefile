@@ -34,6 +34,8 @@ XPBD_CATEGORIES := Shirt Trousers Dress Skirt Jumpsuit
 XPBD_TRAJECTORIES ?= 40 20 12 12 12
 XPBD_TRIALS ?= 40
 XPBD_SMALL_TRIALS ?= 20
+# the seed-0 collection both the calibration and the GNN train on (resumed where present)
+XPBD_COLLECT = $(VENV)/bin/medor-collect --out $(XPBD_DATA) --categories $(XPBD_CATEGORIES) --trajectories $(XPBD_TRAJECTORIES) --length 5 --workers 2 --seed 0
 
 # The ranking experiment of docs/planning.md: XPBD's parameters searched for the ranking of the
 # planner's own candidates rather than for vertex error (bench/fit_xpbd_ranking.py). 6 tuning states
@@ -97,14 +99,14 @@ test: setup
 	$(PY) -m pytest
 
 dynamics-model: setup
-	$(VENV)/bin/medor-collect --out $(XPBD_DATA) --categories $(XPBD_CATEGORIES) --trajectories $(XPBD_TRAJECTORIES) --length 5 --workers 2 --seed 0
+	$(XPBD_COLLECT)
 	$(VENV)/bin/medor-train-dynamics --data $(XPBD_DATA) --out $(DYNAMICS_RUN) --model cpu-global --epochs $(DYNAMICS_EPOCHS) --batches-per-epoch 300 --learning-rate 3e-4 --noise-std $(DYNAMICS_NOISE) --seed 0 --threads 1 --float32
 	mkdir -p models && cp $(DYNAMICS_RUN)/model.pt models/gnn_cpu.pt && cp $(DYNAMICS_RUN)/metrics.json models/gnn_cpu_metrics.json && cp $(DYNAMICS_RUN)/loss.png models/gnn_cpu_loss.png
 	$(VENV)/bin/medor-collect --out $(DYNAMICS_TEST_DATA) --categories $(XPBD_CATEGORIES) --trajectories 2 --length 5 --workers 2 --seed 7
 	$(PY) bench/bench_dynamics.py --skip-speed --all-trajectories --data $(DYNAMICS_TEST_DATA) --checkpoint models/gnn_cpu.pt --xpbd-params-file xpbd_calibrated.yaml
 
 xpbd-calibration: setup
-	$(VENV)/bin/medor-collect --out $(XPBD_DATA) --categories $(XPBD_CATEGORIES) --trajectories $(XPBD_TRAJECTORIES) --length 5 --workers 2 --seed 0
+	$(XPBD_COLLECT)
 	$(VENV)/bin/medor-calibrate-xpbd --data $(XPBD_DATA) --categories Shirt Trousers --trials $(XPBD_TRIALS) --train-actions 60 --out src/medor_dynamics/config/xpbd_calibrated.yaml
 	$(VENV)/bin/medor-calibrate-xpbd --data $(XPBD_DATA) --categories Dress Skirt Jumpsuit --validation-fraction 0.2 --trials $(XPBD_SMALL_TRIALS) --train-actions 60 --update --out src/medor_dynamics/config/xpbd_calibrated.yaml
 

@@ -333,9 +333,7 @@ class GnnDynamics(nn.Module):
         (only the global latent needs it)."""
         index = edge_index(senders, receivers, nodes.shape[0])
         nodes, edges = self.node_encoder(nodes), self.edge_encoder(edges)
-        latent = torch.cat(pooled(nodes, graphs), dim=1) if self.config.global_latent else None
-        if latent is not None:
-            latent = self.global_encoder(latent)
+        latent = self.global_encoder(torch.cat(pooled(nodes, graphs), dim=1)) if self.config.global_latent else None
         for block in self.processor:
             nodes, edges, latent = block(nodes, edges, index, latent)
         return self.decoder(nodes)

@@ -523,7 +523,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="validate and ship a moving average of the weights with this decay per batch (0: off)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    autocast_bf16 = args.bfloat16 or (not args.float32 and native_bfloat16())
+    autocast_bf16 = True if args.bfloat16 else False if args.float32 else defaults.autocast_bf16
     config = TrainConfig(model=args.model, epochs=args.epochs, batch_size=args.batch_size,
                          learning_rate=args.learning_rate, noise_std=args.noise_std, seed=args.seed,
                          batches_per_epoch=args.batches_per_epoch, autocast_bf16=autocast_bf16,

@@ -100,7 +100,8 @@ def _world_rays(camera: PinholeCamera, uv: np.ndarray) -> np.ndarray:
 
 
 def _offsets(rng: np.random.Generator, n: int, config: SamplerConfig) -> np.ndarray:
-    direction = np.column_stack([rng.uniform(-0.5, 0.5, n), rng.uniform(-0.5, 0.5, n), rng.uniform(*config.vertical_range, n)])
+    direction = np.column_stack([rng.uniform(-0.5, 0.5, n), rng.uniform(-0.5, 0.5, n),
+                                 rng.uniform(*config.vertical_range, n)])
     direction /= np.linalg.norm(direction, axis=1, keepdims=True).clip(1e-9)
     return direction * rng.uniform(*config.distance_range, size=(n, 1))
 
