@@ -20,6 +20,7 @@
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
+  <!-- mujoco (cloth_physics, imported lazily) has no rosdep key for Ubuntu noble: pip install -r requirements-libs.in -->
 
   <test_depend>python3-pytest</test_depend>
 

@@ -14,7 +14,9 @@ Backends (measured figures in the README and ``bench/bench_sim.py``):
 
 - ``mujoco`` (default): ``flexcomp type="mesh" dim="2"`` with edge equalities, self-collision
   ``selfcollide="auto"``, a mocap picker attached through one inactive-by-default ``connect``
-  equality per vertex. Stable for folds and self-contact, deterministic.
+  equality per vertex. Stable for folds and self-contact, deterministic. It and the
+  ``ClothWorld`` interface live in ``medor_core.cloth_physics`` (re-exported here), since
+  dynamics_node's ``mujoco`` model runs the same physics on the planning mesh.
 - ``pybullet``: deformable world, mass-spring cloth, a box table (soft bodies do not collide with
   PyBullet's infinite plane), a picker sphere moved by a fixed constraint (``changeConstraint``)
   with the grabbed nodes attached by ``createSoftBodyAnchor``. Self-collision is off by default:
@@ -28,86 +30,33 @@ one-to-one: Flex is position based; here stretch is an equality constraint (MuJo
 
 from __future__ import annotations
 
-import abc
 import os
 import tempfile
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
-from medor_core.overrides import field_overrides
-from medor_core.topology import edge_lengths, hinges, unique_edges
+from medor_core.cloth_physics import (  # noqa: F401 - re-exported: the simulator's names
+    BENDING_STIFFNESS_OF_OLDER_FILES,
+    DEFAULT_BENDING_STIFFNESS,
+    GRAVITY,
+    ClothWorld,
+    DivergenceLimits,
+    MujocoClothWorld,
+    MujocoParams,
+    NothingToGrabError,
+    PickPlaceResult,
+    PrimitiveParams,
+    SimulationDivergedError,
+    bending_springs,
+    garment_area,
+    mujoco_overrides,
+    obj_text,
+)
 from medor_sim_bridge.garments import Garment
 
 BACKENDS = ("mujoco", "pybullet")
-GRAVITY = 9.81  # m / s^2
 DEFAULT_BACKEND = "mujoco"
-
-
-class SimulationDivergedError(RuntimeError):
-    """The cloth state became non-physical (non-finite, through the table, far away, torn)."""
-
-
-class NothingToGrabError(ValueError):
-    """No cloth vertex lies within reach of the pick point."""
-
-
-@dataclass(frozen=True)
-class PrimitiveParams:
-    """The pick-and-place primitive (paper Table 5 and reference code)."""
-
-    control_dt: float = 0.01  # s per primitive step (Flex dt)
-    move_steps: int = 50
-    settle_steps: int = 30
-    picker_radius: float = 0.01  # m (paper)
-    pick_threshold: float = 0.00625  # m (paper): reach beyond the picker radius
-    record_interval: float = 0.05  # s of simulated time between recorded frames (GNN dt)
-
-
-@dataclass(frozen=True)
-class DivergenceLimits:
-    below_table: float = 0.02  # m a vertex may sink below z = 0 (transient contact penetration at 10-20 g: ~1.1 cm)
-    workspace_half_extent: float = 1.0  # m from the origin in x and y
-    max_height: float = 1.0  # m
-    max_edge_stretch: float = 2.5  # edge length / rest length
-
-
-#: MuJoCo bending springs of the default physics, N/m (``MujocoParams.bending_stiffness``).
-DEFAULT_BENDING_STIFFNESS = 1.0
-#: What saved states, episodes and collections that record no bending springs were made with: files
-#: written before the springs existed, on the limp cloth.
-BENDING_STIFFNESS_OF_OLDER_FILES = 0.0
-
-
-@dataclass(frozen=True)
-class MujocoParams:
-    timestep: float = 0.002
-    iterations: int = 100  # Newton iterations
-    edge_solref: tuple[float, float] = (0.004, 1.0)
-    edge_damping: float = 0.001
-    vertex_radius: float = 0.002  # m, flex collision radius
-    contact_margin: float = 0.002
-    contact_solref: tuple[float, float] = (0.004, 1.0)
-    friction: float = 0.8
-    areal_density: float = 0.2  # kg / m^2 of one layer
-    grab_solref: tuple[float, float] = (0.004, 1.0)
-    # Bending springs (see ``bending_springs``): stiffness k in N/m of each spring (force k x its
-    # change of length), damping in N s/m along it. 0 = no bending term, the cloth has no bending
-    # stiffness (bit-identical to the backend before the term existed). The forces are explicit:
-    # stable while (springs per vertex ~6) x k dt^2 / vertex mass stays well below 1; vertex mass =
-    # areal_density x area / V, ~5e-5-8e-5 kg at the default resolution. The default (1 N/m) was
-    # chosen by medor-eval on 10 unseen states at rest per category: the Oracle's flattening NI
-    # after 3 went from 0.08 to 0.53 (Shirt) and from 0.15 to 0.39 (Trousers) (docs/planning.md).
-    bending_stiffness: float = DEFAULT_BENDING_STIFFNESS
-    bending_damping: float = 0.0
-
-
-def mujoco_overrides(items: list[str]) -> dict:
-    """``NAME=VALUE`` strings as ``MujocoParams`` field overrides (tuples as comma-separated values),
-    for ``dataclasses.replace``; ValueError names an unknown field."""
-    return field_overrides(MujocoParams(), items)
 
 
 @dataclass(frozen=True)
@@ -122,343 +71,6 @@ class PybulletParams:
     areal_density: float = 0.2
     picker_max_force: float = 100.0
 
-
-@dataclass(frozen=True, eq=False)
-class PickPlaceResult:
-    """picked_vertex: index of the vertex nearest the pick point.
-    frames: (T, V, 3) float32 positions every ``record_interval`` s, first = before the move.
-    picker: (T, 3) float32 picker positions at those times (NaN once released).
-    """
-
-    picked_vertex: int
-    grabbed: np.ndarray
-    frames: np.ndarray
-    picker: np.ndarray
-
-
-def bending_springs(garment: Garment) -> tuple[np.ndarray, np.ndarray]:
-    """Bending springs of mass-spring cloth: (H, 2) vertex pairs and (H,) float64 rest lengths, m.
-
-    For every mesh edge shared by exactly two triangles, a spring joins the two vertices opposite it;
-    its rest length is their distance with the two triangles unfolded flat (from the rest edge
-    lengths: the rest pose of a garment is inflated, its flat pattern is the rest state of the
-    cloth). Edges on a seam (the two triangles on different layers) get none: the flat rest pose of a
-    seam is folded, sewn layers lying on each other."""
-    p = garment.rest_positions.astype(np.float64)
-    layer = garment.layer.astype(np.int64)
-    a, b, c, d = hinges(garment.faces).T
-    same_layer = np.sign(layer[a] + layer[b] + layer[c]) == np.sign(layer[a] + layer[b] + layer[d])
-    a, b, c, d = a[same_layer], b[same_layer], c[same_layer], d[same_layer]
-
-    def length(i, j):
-        return np.linalg.norm(p[i] - p[j], axis=1)
-
-    ab = length(a, b)
-
-    def apex(ac, bc):  # the third vertex with a at (0, 0) and b at (ab, 0): (x, |y|)
-        x = (ac ** 2 - bc ** 2 + ab ** 2) / (2 * ab)
-        return x, np.sqrt(np.maximum(ac ** 2 - x ** 2, 0.0))
-
-    xc, yc = apex(length(a, c), length(b, c))
-    xd, yd = apex(length(a, d), length(b, d))
-    rest = np.hypot(xc - xd, yc + yd)  # unfolded flat: c and d on opposite sides of the edge
-    return np.column_stack([c, d]), rest
-
-
-def garment_area(garment: Garment) -> float:
-    p = garment.rest_positions.astype(np.float64)
-    f = garment.faces
-    return float(0.5 * np.linalg.norm(np.cross(p[f[:, 1]] - p[f[:, 0]], p[f[:, 2]] - p[f[:, 0]]), axis=1).sum())
-
-
-class ClothWorld(abc.ABC):
-    """One garment on a table with a picker. Subclasses implement the physics calls."""
-
-    backend: str = ""
-
-    #: MuJoCo's bending-spring stiffness, N/m (``MujocoParams.bending_stiffness``); 0 for other backends.
-    bending_stiffness = 0.0
-
-    def __init__(self, limits: DivergenceLimits = DivergenceLimits()):
-        self.limits = limits
-        self.garment: Garment | None = None
-        self._edges = np.zeros((0, 2), np.int64)
-        self._rest_lengths = np.zeros(0)
-
-    # -- backend API ---------------------------------------------------------------------------
-    @property
-    @abc.abstractmethod
-    def timestep(self) -> float:
-        """Physics timestep of the backend, s."""
-
-    @abc.abstractmethod
-    def _load(self, garment: Garment, positions: np.ndarray) -> None: ...
-
-    @abc.abstractmethod
-    def set_positions(self, positions: np.ndarray) -> None:
-        """Teleport the vertices to (V, 3) positions with zero velocity."""
-
-    @abc.abstractmethod
-    def positions(self) -> np.ndarray:
-        """(V, 3) float64 vertex positions, metres, in the garment's vertex order."""
-
-    @abc.abstractmethod
-    def set_gravity_scale(self, scale: float) -> None:
-        """Gravity = scale x 9.81 m/s^2 downwards (the paper flattens goals at 10-20 g)."""
-
-    @abc.abstractmethod
-    def _physics_step(self) -> None: ...
-
-    @abc.abstractmethod
-    def _attach(self, vertices: np.ndarray, picker_position: np.ndarray) -> None: ...
-
-    @abc.abstractmethod
-    def _move_picker(self, target: np.ndarray) -> None: ...
-
-    @abc.abstractmethod
-    def _detach(self) -> None: ...
-
-    def close(self) -> None:
-        """Free the backend's resources."""
-
-    # -- shared behaviour ----------------------------------------------------------------------
-    def load(self, garment: Garment, positions: np.ndarray | None = None) -> None:
-        """Put ``garment`` in the world; its rest pose gives the rest lengths. ``positions``
-        (V, 3) defaults to the rest pose."""
-        start = garment.rest_positions if positions is None else np.asarray(positions, np.float64)
-        if start.shape != garment.rest_positions.shape:
-            raise ValueError(f"positions: expected shape {garment.rest_positions.shape}, got {start.shape}")
-        self.garment = garment
-        self._edges = unique_edges(garment.faces)
-        self._rest_lengths = edge_lengths(garment.rest_positions, self._edges)
-        self._load(garment, start)
-
-    def edge_stretch(self, positions: np.ndarray | None = None) -> np.ndarray:
-        """(E,) edge length / rest length of the current (or given) positions."""
-        current = self.positions() if positions is None else positions
-        return edge_lengths(current, self._edges) / self._rest_lengths
-
-    def check_divergence(self, positions: np.ndarray | None = None) -> None:
-        positions = self.positions() if positions is None else positions
-        limits = self.limits
-        if not np.isfinite(positions).all():
-            raise SimulationDivergedError(f"{self.backend}: non-finite vertex positions")
-        if positions[:, 2].min() < -limits.below_table:
-            raise SimulationDivergedError(f"{self.backend}: vertex {positions[:, 2].min():.3f} m below the table")
-        if np.abs(positions[:, :2]).max() > limits.workspace_half_extent or positions[:, 2].max() > limits.max_height:
-            raise SimulationDivergedError(f"{self.backend}: vertex far outside the workspace")
-        stretch = self.edge_stretch(positions).max()
-        if stretch > limits.max_edge_stretch:
-            raise SimulationDivergedError(f"{self.backend}: edge stretched to {stretch:.2f} x its rest length")
-
-    def advance(self, duration: float, picker_target: np.ndarray | None = None) -> None:
-        """Run physics for ``duration`` s (whole backend steps), picker driven to ``picker_target``."""
-        if picker_target is not None:
-            self._move_picker(np.asarray(picker_target, np.float64))
-        for _ in range(max(1, int(round(duration / self.timestep)))):
-            self._physics_step()
-        self.check_divergence()
-
-    def settle(self, duration: float, control_dt: float = PrimitiveParams.control_dt) -> None:
-        for _ in range(max(1, int(round(duration / control_dt)))):
-            self.advance(control_dt)
-
-    def vertices_to_grab(self, pick: np.ndarray, params: PrimitiveParams) -> tuple[int, np.ndarray]:
-        """Nearest vertex to ``pick`` (within reach) and the vertices within the picker radius of it
-        that are joined to it through mesh edges inside that radius (its own layer, not those under it).
-
-        When no vertex is within reach of the point itself, the gripper comes down vertically at the
-        pick's (x, y) and closes on the highest vertex within reach of that vertical line (the top
-        layer it meets): a pick a reconstruction put a little above or below the cloth still grasps
-        it, as a top-down gripper does; picks at a vertex (the oracle's, the data's) are unchanged."""
-        positions = self.positions()
-        distance = np.linalg.norm(positions - pick, axis=1)
-        nearest = int(np.argmin(distance))
-        reach = params.picker_radius + params.pick_threshold
-        if distance[nearest] > reach:
-            below = np.flatnonzero(np.linalg.norm(positions[:, :2] - pick[:2], axis=1) <= reach)
-            if not len(below):
-                raise NothingToGrabError(f"no cloth within {reach:.4f} m of the pick point or under it "
-                                         f"(nearest vertex {distance[nearest]:.4f} m away)")
-            nearest = int(below[np.argmax(positions[below, 2])])
-        around = np.flatnonzero(np.linalg.norm(positions - positions[nearest], axis=1) <= params.picker_radius)
-        inside = np.zeros(len(positions), bool)
-        inside[around] = True
-        edges = self._edges[inside[self._edges].all(axis=1)]
-        graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(positions),) * 2)
-        _, component = connected_components(graph, directed=False)
-        return nearest, around[component[around] == component[nearest]]
-
-    def pick_and_place(self, pick: np.ndarray, place: np.ndarray, params: PrimitiveParams = PrimitiveParams(),
-                       on_step=None) -> PickPlaceResult:
-        """Execute the primitive; returns the trajectory sampled every ``record_interval`` s.
-
-        ``on_step(step, total, picker)`` is called after every control step when given: ``step`` of
-        ``total`` (move steps, then settle steps), ``picker`` the picker's target (3,) or None once it
-        has released. An exception it raises during the move (a canceled goal) releases the cloth
-        and propagates, without the settle."""
-        pick, place = np.asarray(pick, np.float64), np.asarray(place, np.float64)
-        nearest, grabbed = self.vertices_to_grab(pick, params)
-        start = self.positions()[nearest]
-        record_every = max(1, int(round(params.record_interval / params.control_dt)))
-        total = params.move_steps + params.settle_steps
-        frames, picker = [self.positions().astype(np.float32)], [start.astype(np.float32)]
-        self._attach(grabbed, start)
-        try:
-            for k in range(1, params.move_steps + 1):
-                target = start + (place - start) * k / params.move_steps
-                self.advance(params.control_dt, target)
-                if on_step is not None:
-                    on_step(k, total, target)
-                if k % record_every == 0:
-                    frames.append(self.positions().astype(np.float32))
-                    picker.append(target.astype(np.float32))
-        finally:
-            self._detach()
-        for k in range(1, params.settle_steps + 1):
-            self.advance(params.control_dt)
-            if on_step is not None:
-                on_step(params.move_steps + k, total, None)
-            if (params.move_steps + k) % record_every == 0:
-                frames.append(self.positions().astype(np.float32))
-                picker.append(np.full(3, np.nan, np.float32))
-        return PickPlaceResult(picked_vertex=nearest, grabbed=grabbed, frames=np.stack(frames),
-                               picker=np.stack(picker))
-
-
-# --- MuJoCo flex ---------------------------------------------------------------------------------
-
-def _obj_text(positions: np.ndarray, faces: np.ndarray) -> str:
-    vertices = "".join(f"v {x:.9g} {y:.9g} {z:.9g}\n" for x, y, z in positions)
-    return vertices + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in faces)
-
-
-class MujocoClothWorld(ClothWorld):
-    backend = "mujoco"
-
-    def __init__(self, params: MujocoParams = MujocoParams(), limits: DivergenceLimits = DivergenceLimits()):
-        super().__init__(limits)
-        self.params = params
-        self._model = self._data = None
-
-    @property
-    def bending_stiffness(self) -> float:
-        return self.params.bending_stiffness
-
-    @property
-    def timestep(self) -> float:
-        return self.params.timestep
-
-    def _xml(self, garment: Garment) -> str:
-        p = self.params
-        mass = p.areal_density * garment_area(garment)
-        grabs = "".join(f'<connect name="grab{i}" body1="picker" body2="cloth_{i}" anchor="0 0 0" active="false" '
-                        f'solref="{p.grab_solref[0]} {p.grab_solref[1]}"/>' for i in range(garment.num_vertices))
-        return f"""
-<mujoco model="cloth_world">
-  <option timestep="{p.timestep}" gravity="0 0 -{GRAVITY}" integrator="implicitfast" solver="Newton" iterations="{p.iterations}"
-          tolerance="1e-6"/>
-  <worldbody>
-    <geom name="table" type="plane" size="1 1 0.01" friction="{p.friction}"/>
-    <body name="picker" mocap="true" pos="0 0 0.6"/>
-    <flexcomp name="cloth" type="mesh" file="garment.obj" dim="2" radius="{p.vertex_radius}" mass="{mass}">
-      <edge equality="true" solref="{p.edge_solref[0]} {p.edge_solref[1]}" damping="{p.edge_damping}"/>
-      <contact selfcollide="auto" margin="{p.contact_margin}" friction="{p.friction}"
-               solref="{p.contact_solref[0]} {p.contact_solref[1]}"/>
-    </flexcomp>
-  </worldbody>
-  <equality>{grabs}</equality>
-</mujoco>"""
-
-    def _load(self, garment: Garment, positions: np.ndarray) -> None:
-        import mujoco
-
-        obj = _obj_text(garment.rest_positions.astype(np.float64), garment.faces)
-        self._model = mujoco.MjModel.from_xml_string(self._xml(garment), {"garment.obj": obj.encode()})
-        self._data = mujoco.MjData(self._model)
-        model = self._model
-        body_ids = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"cloth_{i}")
-                             for i in range(garment.num_vertices)])
-        joint_start = model.body_jntadr[body_ids]
-        if (model.body_jntnum[body_ids] != 3).any():
-            raise RuntimeError("mujoco: expected three slide joints per flex vertex")
-        self._qpos_index = model.jnt_qposadr[joint_start[:, None] + np.arange(3)]  # (V, 3)
-        self._qvel_index = model.jnt_dofadr[joint_start[:, None] + np.arange(3)]
-        self._body_origin = model.body_pos[body_ids].copy()
-        self._grab_ids = np.array([mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_EQUALITY, f"grab{i}")
-                                   for i in range(garment.num_vertices)])
-        self._vertex_start = int(model.flex_vertadr[0])
-        self._data.qfrc_applied[:] = 0.0
-        self._bending = None
-        if self.params.bending_stiffness > 0.0:
-            pairs, rest = bending_springs(garment)
-            n, h = garment.num_vertices, len(pairs)
-            # (V, H) incidence: + at the spring's first vertex, - at its second
-            incidence = coo_matrix((np.r_[np.ones(h), -np.ones(h)], (pairs.T.ravel(), np.tile(np.arange(h), 2))),
-                                   shape=(n, h)).tocsr()
-            self._bending = (pairs, rest, incidence)
-        self.set_positions(positions)
-
-    def set_positions(self, positions: np.ndarray) -> None:
-        import mujoco
-
-        data = self._data
-        data.qpos[self._qpos_index] = np.asarray(positions, np.float64) - self._body_origin
-        data.qvel[self._qvel_index] = 0.0
-        mujoco.mj_forward(self._model, data)
-
-    def set_gravity_scale(self, scale: float) -> None:
-        self._model.opt.gravity[:] = (0.0, 0.0, -GRAVITY * scale)
-
-    def positions(self) -> np.ndarray:
-        n = self.garment.num_vertices
-        return self._data.flexvert_xpos[self._vertex_start:self._vertex_start + n].copy()
-
-    def _physics_step(self) -> None:
-        import mujoco
-
-        if self._bending is not None:
-            self._apply_bending()
-        mujoco.mj_step(self._model, self._data)
-
-    def _apply_bending(self) -> None:
-        """Bending-spring forces (``bending_springs``) into ``qfrc_applied`` at the vertex dofs.
-
-        Written by hand because MuJoCo's own flex bending (``elasticity elastic2d="bend"``) needs
-        the ``discrete``/Euler integrator and this backend runs ``implicitfast``; the forces are
-        therefore explicit in the step (see ``MujocoParams.bending_stiffness`` for the stable range)."""
-        data, p = self._data, self.params
-        pairs, rest, incidence = self._bending
-        positions = data.qpos[self._qpos_index] + self._body_origin
-        velocities = data.qvel[self._qvel_index]
-        delta = positions[pairs[:, 1]] - positions[pairs[:, 0]]
-        length = np.linalg.norm(delta, axis=1)
-        direction = delta / np.maximum(length, 1e-12)[:, None]
-        tension = p.bending_stiffness * (length - rest)
-        if p.bending_damping > 0.0:
-            tension += p.bending_damping * ((velocities[pairs[:, 1]] - velocities[pairs[:, 0]]) * direction).sum(axis=1)
-        data.qfrc_applied[self._qvel_index] = incidence @ (tension[:, None] * direction)
-
-    def _attach(self, vertices: np.ndarray, picker_position: np.ndarray) -> None:
-        import mujoco
-
-        self._data.mocap_pos[0] = picker_position
-        positions = self.positions()
-        for vertex in vertices:
-            eq = self._grab_ids[vertex]
-            self._model.eq_data[eq, 0:3] = positions[vertex] - picker_position  # anchor in the picker frame
-            self._model.eq_data[eq, 3:6] = 0.0  # the vertex body's origin
-            self._data.eq_active[eq] = 1
-        mujoco.mj_forward(self._model, self._data)
-
-    def _move_picker(self, target: np.ndarray) -> None:
-        self._data.mocap_pos[0] = target
-
-    def _detach(self) -> None:
-        self._data.eq_active[self._grab_ids] = 0
-
-
-# --- PyBullet ------------------------------------------------------------------------------------
 
 class PybulletClothWorld(ClothWorld):
     backend = "pybullet"
@@ -487,7 +99,7 @@ class PybulletClothWorld(ClothWorld):
         with tempfile.TemporaryDirectory() as tmp:
             path = os.path.join(tmp, "garment.obj")
             with open(path, "w") as file:
-                file.write(_obj_text(garment.rest_positions.astype(np.float64), garment.faces))
+                file.write(obj_text(garment.rest_positions.astype(np.float64), garment.faces))
             self._cloth = pb.loadSoftBody(
                 path, mass=p.areal_density * garment_area(garment), useNeoHookean=0, useMassSpring=1,
                 useBendingSprings=1, springElasticStiffness=p.spring_elastic_stiffness,
