@@ -95,7 +95,7 @@ def test_a_missing_checkpoint_fails_at_start_up_naming_the_file(tmp_path):
 
 
 @pytest.mark.parametrize("override, words", [
-    ("model:=lstm", "parameter 'model' = 'lstm' (from -p model:=lstm): not one of ('xpbd', 'gnn')"),
+    ("model:=lstm", "parameter 'model' = 'lstm' (from -p model:=lstm): not one of ('xpbd', 'gnn', 'mujoco')"),
     ("chunk_size:=0", "parameter 'chunk_size' (from -p chunk_size:=0): outside [1, 4096]"),
     ("torch_threads:=two", "parameter 'torch_threads' (from -p torch_threads:=two): expected an integer"),
 ])
@@ -108,3 +108,38 @@ def test_compile_with_the_xpbd_model_fails_at_start_up_naming_the_parameter():
     result = subprocess.run(node_command() + ["-p", "model:=xpbd", "-p", "compile:=true"], capture_output=True,
                             text=True, timeout=60)
     assert result.returncode == 2 and "compile: only model 'gnn'" in result.stderr
+
+
+def test_the_mujoco_model_simulates_each_candidate_and_refuses_more_than_its_maximum(ros_context):
+    import rclpy
+    from medor_msgs.srv import PredictRollouts
+    from rclpy.executors import SingleThreadedExecutor
+
+    from medor_core import codecs
+    from medor_core.types import RolloutRequest
+    from test_xpbd import flat_sheet
+
+    process = subprocess.Popen(node_command() + ["-p", "model:=mujoco", "-p", "mujoco_max_candidates:=3"],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    node = rclpy.create_node("test_dynamics_node_mujoco", context=ros_context)
+    executor = SingleThreadedExecutor(context=ros_context)
+    executor.add_node(node)
+    try:
+        client = node.create_client(PredictRollouts, "/medor/predict_rollouts")
+        assert client.wait_for_service(timeout_sec=60.0)
+        sheet = flat_sheet(6, 0.1)
+        corner = sheet.positions[0].astype(np.float64)
+        places = np.stack([corner, corner + [-0.04, 0.0, 0.02]])  # a no-op, then a pull outward
+        request = RolloutRequest(mesh=sheet, picks=np.stack([corner, corner]), places=places)
+        result = codecs.rollout_result_from_response(call(executor, client, codecs.rollout_request_to_msg(request)))
+        assert result.final_positions.shape == (2, 36, 3)
+        np.testing.assert_array_equal(result.final_positions[0], sheet.positions)
+        assert result.final_positions[1, 0, 0] < corner[0] - 0.02, "the pulled corner did not follow the picker"
+        many = RolloutRequest(mesh=sheet, picks=np.repeat(corner[None], 4, 0), places=np.repeat(places[1:], 4, 0))
+        response = call(executor, client, codecs.rollout_request_to_msg(many))
+        assert not response.success and "max_candidates 3" in response.error, response.error
+        assert process.poll() is None
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        stop_process(process)

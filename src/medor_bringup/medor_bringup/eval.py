@@ -395,7 +395,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--early-stop", action="store_true", help=f"stop an episode at NI >= {EARLY_STOP_NI}")
     parser.add_argument("--candidates", type=int, default=500)
     parser.add_argument("--ceiling-candidates", type=int, default=20)
-    parser.add_argument("--model", default="xpbd", choices=("xpbd", "gnn"))
+    parser.add_argument("--model", default="xpbd", choices=("xpbd", "gnn", "mujoco"),
+                        help="dynamics_node's model; with mujoco use --candidates in the tens (one simulation each)")
     parser.add_argument("--checkpoint", default="")
     parser.add_argument("--dynamics-param", action="append", default=[], metavar="NAME:=VALUE")
     parser.add_argument("--perception-param", action="append", default=[], metavar="NAME:=VALUE")

@@ -69,7 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--actions", type=int, default=3)
     parser.add_argument("--initial-state-mode", default="random", choices=("random", "drop", "flat", "folded"))
     parser.add_argument("--candidates", type=int, default=500)
-    parser.add_argument("--model", default="xpbd", choices=("xpbd", "gnn"))
+    parser.add_argument("--model", default="xpbd", choices=("xpbd", "gnn", "mujoco"),
+                        help="dynamics_node's model; with mujoco use --candidates in the tens (one simulation each)")
     parser.add_argument("--checkpoint", default="")
     parser.add_argument("--dynamics-param", action="append", default=[], metavar="NAME:=VALUE",
                         help="another dynamics_node parameter, e.g. dtype:=bfloat16 or compile:=true (repeatable)")

@@ -2,10 +2,11 @@
 # (installed as share/medor_dynamics/config/dynamics.yaml). Ranges and meanings: dynamics_node.py PARAMETERS.
 dynamics_node:
   ros__parameters:
-    model: xpbd          # xpbd (no weights) | gnn
+    model: xpbd          # xpbd (no weights) | mujoco (simulated candidates, no weights; tens of them) | gnn
     checkpoint: ""       # model.pt of medor-train-dynamics, for model gnn
     xpbd_params_file: xpbd_calibrated.yaml  # model xpbd: medor-calibrate-xpbd output (a path, or a file
                          # name of share/medor_dynamics/config); "": XpbdParams defaults
+    mujoco_max_candidates: 128  # model mujoco: larger requests are refused (0.3-1 s a candidate)
     device: cpu          # cpu | cuda
     dtype: float32       # float32 | bfloat16 | float64
     chunk_size: 512

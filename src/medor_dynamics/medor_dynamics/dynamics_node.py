@@ -1,14 +1,17 @@
 """dynamics_node: serves /medor/predict_rollouts (medor_msgs/srv/PredictRollouts).
 
-The model is chosen by the ``model`` parameter: ``xpbd`` (physics, no weights, the default) or
-``gnn`` with ``checkpoint`` (a model.pt of medor-train-dynamics; ``compile: true`` runs it through
-torch.compile, compiled before the service starts). Requests are rolled out one at a time by the
-node's worker thread, never in the service callback, which only hands the request over and awaits
-the answer. A request beyond the limits (``max_actions``, ``max_vertices``,
-``max_vertex_rollouts`` = K x N, ``max_steps``) or malformed (wrong array sizes, non-finite values,
-K = 0, no faces) gets ``success: false`` and the reason at once; the node keeps serving. A bad
-model, parameter or checkpoint fails at start-up naming the file and field. Once the model is
-ready the node publishes its heartbeat /medor/predict_rollouts/alive.
+The model is chosen by the ``model`` parameter: ``xpbd`` (physics, no weights, the default),
+``mujoco`` (the simulator's cloth physics on the planning mesh, one simulated pick-and-place per
+candidate: for tens of candidates, ``mujoco_max_candidates``; it ranks the candidates of stiff
+crumpled garments where XPBD and the GNN do not, docs/planning.md) or ``gnn`` with ``checkpoint`` (a
+model.pt of medor-train-dynamics; ``compile: true`` runs it through torch.compile, compiled before
+the service starts). Requests are rolled out one at a time by the node's worker thread, never in the
+service callback, which only hands the request over and awaits the answer. A request beyond the
+limits (``max_actions``, ``max_vertices``, ``max_vertex_rollouts`` = K x N, ``max_steps``) or
+malformed (wrong array sizes, non-finite values, K = 0, no faces) gets ``success: false`` and the
+reason at once; the node keeps serving. A bad model, parameter or checkpoint fails at start-up
+naming the file and field. Once the model is ready the node publishes its heartbeat
+/medor/predict_rollouts/alive.
 
 Run: ``python -m medor_dynamics.dynamics_node --ros-args --params-file <share>/medor_dynamics/config/dynamics.yaml``
 """
@@ -31,14 +34,18 @@ from medor_core.topics import DYNAMICS_HEARTBEAT_TOPIC, PREDICT_ROLLOUTS_SERVICE
 from medor_core.types import InvalidDataError
 from medor_core.worker import Worker, await_job
 from medor_dynamics.predictor import MODELS, XPBD_CALIBRATION, PredictorLimits, RolloutPredictor, make_model
+from medor_dynamics.physics_model import PhysicsModelConfig
 from medor_dynamics.rollout import DEFAULT_PULL_STEPS, DEFAULT_SETTLE_STEPS, RolloutConfig
 
 _LIMITS = PredictorLimits()
 PARAMETERS = [
-    ParameterSpec("model", "xpbd", "dynamics model: xpbd (no weights) or gnn", choices=MODELS),
+    ParameterSpec("model", "xpbd", "dynamics model: xpbd (no weights), mujoco (simulated candidates, no weights) "
+                  "or gnn", choices=MODELS),
     ParameterSpec("checkpoint", "", "model.pt of medor-train-dynamics, for model gnn"),
     ParameterSpec("xpbd_params_file", XPBD_CALIBRATION, "model xpbd: per-category parameters of "
                   "medor-calibrate-xpbd (a path, or a file name of share/medor_dynamics/config); empty: the defaults"),
+    ParameterSpec("mujoco_max_candidates", 128, "model mujoco: larger requests are refused (one simulated "
+                  "pick-and-place, 0.3-1 s, per candidate)", low=1, high=4096),
     ParameterSpec("device", "cpu", "torch device", choices=("cpu", "cuda")),
     ParameterSpec("dtype", "float32", "rollout dtype", choices=("float32", "bfloat16", "float64")),
     ParameterSpec("chunk_size", 512, "candidates rolled out together", low=1, high=4096),
@@ -66,7 +73,8 @@ class DynamicsNode(Node):
         refuse_unappliable_changes(self, PARAMETERS)
         torch.set_num_threads(values["torch_threads"])
         model = make_model(values["model"], values["checkpoint"], values["device"], values["compile"],
-                           values["xpbd_params_file"])
+                           values["xpbd_params_file"],
+                           PhysicsModelConfig(max_candidates=values["mujoco_max_candidates"]))
         config = RolloutConfig(pull_steps=values["pull_steps"], settle_steps=values["settle_steps"],
                                chunk_size=values["chunk_size"], device=values["device"], dtype=values["dtype"])
         limits = PredictorLimits(max_actions=values["max_actions"], max_vertices=values["max_vertices"],
@@ -91,11 +99,12 @@ class DynamicsNode(Node):
             self.get_logger().warning(f"refused a PredictRollouts request: {error}")
             return codecs.rollout_error_to_response(str(error), response)
         try:
-            result = await await_job(self.executor, self.worker, self.predictor, rollout_request)
+            result = await await_job(self.executor, self.worker, self.predictor, rollout_request,
+                                     self.worker.stopping.is_set)
         except Exception as error:  # noqa: BLE001 - the service must answer and survive
             self.get_logger().error(f"PredictRollouts failed: {type(error).__name__}: {error}")
             return codecs.rollout_error_to_response(f"{type(error).__name__}: {error}", response)
-        if result is None:
+        if result is None or self.worker.stopping.is_set():  # cancelled, or a mujoco request cut short
             return codecs.rollout_error_to_response("dynamics_node is shutting down", response)
         self.get_logger().info(f"predicted {result.final_positions.shape[0]} rollouts in {result.compute_time_s:.2f} s")
         return codecs.rollout_result_to_response(result, response)

@@ -1,9 +1,11 @@
 """The dynamics service's pure core: choose and load a model, answer rollout requests.
 
-``make_model("xpbd")`` needs no weights; ``make_model("gnn", checkpoint)`` loads a checkpoint of
-``medor-train-dynamics`` (weights_only) and fails at start-up with the file and field named when it
-is missing or malformed; ``make_model("xpbd", xpbd_params_file=...)`` uses the per-category
-parameters of ``medor-calibrate-xpbd`` (``CategoryModels``); ``compile=True`` runs the GNN through torch.compile, which
+``make_model("xpbd")`` needs no weights, nor does ``make_model("mujoco")`` (the simulator's cloth
+physics on the planning mesh, ``physics_model``; tens of candidates, not 500); ``make_model("gnn",
+checkpoint)`` loads a checkpoint of ``medor-train-dynamics`` (weights_only) and fails at start-up
+with the file and field named when it is missing or malformed; ``make_model("xpbd",
+xpbd_params_file=...)`` uses the per-category parameters of ``medor-calibrate-xpbd``
+(``CategoryModels``); ``compile=True`` runs the GNN through torch.compile, which
 ``RolloutPredictor.warm_up`` then compiles before the first request.
 """
 
@@ -21,7 +23,7 @@ from medor_dynamics.gnn import load_checkpoint
 from medor_dynamics.rollout import RolloutConfig, predict, warm_up
 from medor_dynamics.xpbd import XpbdModel
 
-MODELS = ("xpbd", "gnn")
+MODELS = ("xpbd", "gnn", "mujoco")
 #: The shipped ``medor-calibrate-xpbd`` file (share/medor_dynamics/config), the nodes' default.
 XPBD_CALIBRATION = "xpbd_calibrated.yaml"
 
@@ -52,10 +54,17 @@ def resolve_xpbd_params_file(value: str) -> Path:
 
 
 def make_model(kind: str, checkpoint: str = "", device: str = "cpu", compile: bool = False,
-               xpbd_params_file: str = ""):
+               xpbd_params_file: str = "", physics=None):
     """``xpbd_params_file`` (model xpbd; other models ignore it): a ``medor-calibrate-xpbd`` file; its
     categories get their fitted parameters (a ``CategoryModels``). A bad file fails here, naming the
-    file and field."""
+    file and field. ``physics`` (model mujoco): a ``physics_model.PhysicsModelConfig`` (default: the
+    simulator's physics and primitive)."""
+    if kind == "mujoco":
+        if compile:
+            raise ValueError("compile: only model 'gnn' is compiled; use compile false with 'mujoco'")
+        from medor_dynamics.physics_model import MujocoDynamics, PhysicsModelConfig
+
+        return MujocoDynamics(physics or PhysicsModelConfig())
     if kind == "xpbd":
         if compile:
             raise ValueError("compile: only model 'gnn' is compiled; use compile false with 'xpbd'")
@@ -93,9 +102,12 @@ class RolloutPredictor:
         self.config = config
         self.limits = limits
 
-    def __call__(self, request: RolloutRequest) -> RolloutResult:
-        """Raises InvalidDataError for requests the model cannot take."""
+    def __call__(self, request: RolloutRequest, should_stop=None) -> RolloutResult:
+        """Raises InvalidDataError for requests the model cannot take. ``should_stop() -> bool``: a
+        model that simulates candidate by candidate (``mujoco``) stops early when it turns true."""
         self.check(request)
+        if hasattr(self.model, "predict_request"):
+            return self.model.predict_request(request, should_stop)
         model = self.model.for_category(request.mesh.category) if isinstance(self.model, CategoryModels) else self.model
         with torch.no_grad():
             return predict(model, request, self.config)
@@ -104,6 +116,8 @@ class RolloutPredictor:
         """Raises InvalidDataError naming why ``request`` is beyond this predictor (cheap: no rollout)."""
         if request.mesh.num_faces == 0:
             raise InvalidDataError("mesh: has no faces, so no mesh edges")
+        if hasattr(self.model, "check"):
+            self.model.check(request)
         if request.num_actions > self.limits.max_actions:
             raise InvalidDataError(f"num_actions: {request.num_actions} exceeds max_actions {self.limits.max_actions}")
         if request.mesh.num_vertices > self.limits.max_vertices:
@@ -124,5 +138,8 @@ class RolloutPredictor:
                 raise InvalidDataError(f"{name}: {getattr(request, name)} exceeds max_steps {self.limits.max_steps}")
 
     def warm_up(self) -> None:
-        """Compile (a compiled GNN) or fill the caches now, on a small grid, not in the first request."""
+        """Compile (a compiled GNN) or fill the caches now, on a small grid, not in the first request
+        (nothing to do for the ``mujoco`` model)."""
+        if hasattr(self.model, "predict_request"):
+            return
         warm_up(self.model.default if isinstance(self.model, CategoryModels) else self.model, self.config)

@@ -85,7 +85,7 @@ PARAMETERS = [
                   "the dynamics service: /medor/predict_rollouts, or /sim/predict_rollouts (the simulator: a ceiling)"),
     ParameterSpec("method", "medor", "method name carried by goals and decisions (medor, oracle, vcd, ...)"),
     ParameterSpec("in_process", False, "run the rollout engine in this process instead of calling dynamics_node"),
-    ParameterSpec("model", "xpbd", "in-process model", choices=("xpbd", "gnn")),
+    ParameterSpec("model", "xpbd", "in-process model", choices=("xpbd", "gnn", "mujoco")),
     ParameterSpec("checkpoint", "", "in-process gnn checkpoint"),
     ParameterSpec("xpbd_params_file", "xpbd_calibrated.yaml", "in-process xpbd: per-category parameters of "
                   "medor-calibrate-xpbd (as dynamics_node's; empty: the defaults)"),

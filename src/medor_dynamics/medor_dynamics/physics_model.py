@@ -1,0 +1,165 @@
+"""The ``mujoco`` dynamics model: every candidate executed by MuJoCo flex cloth on the planning mesh.
+
+XPBD and the learned GNN rank the candidates of a stiff crumpled garment no better than chance
+(``docs/planning.md``). This model runs the simulator's own physics (``medor_core.cloth_physics``:
+flex stretch equalities, bending springs, self-collision, the same picker and primitive) on the
+mesh the planner plans on, one candidate at a time in a freshly loaded world, as
+``SimulatedRollouts`` does on the simulator's dense mesh. It needs no weights and no simulator
+state: only the request's ``ClothMesh`` (positions, faces, rest pose).
+
+Two choices make a planning mesh a cloth at rest, measured on the 6 Shirt tuning states of
+``make xpbd-ranking`` (mean no-op drift over 0.8 s; Spearman rho of the ``area`` reward against
+the simulated NI of 40 candidates each):
+
+- **layers from the rest pose** (``ClothBody.from_mesh``): a garment's rest pose has its front
+  layer at +y and its back layer at -y, sewn at y = 0, so ``layer = sign(rest y)`` (0 within
+  ``seam_tolerance``); the bending springs then skip the seams as the simulator's do. Bending
+  springs across the seams, resting unfolded flat, push the sewn layers apart: drift 34-91 mm a
+  vertex, rho -0.04. On the Oracle's planning meshes the derived layers equal the simulator's;
+- **stretch at rest in the start pose** (``edge_rest="start"``): each flex edge rests at its
+  length in the start state. A planning edge spans a curved stretch of the dense cloth, so its
+  chord is shorter than its rest length, and the stretch equalities would push the cloth out:
+  with the rest pose's lengths drift 15-58 mm, rho +0.14; with the start's, 3-10 mm (one state
+  51), rho +0.30. The bending springs keep their flat rest lengths, so the energy a crumpled
+  garment stores (and releases when it lands open) stays.
+
+Cost: one simulated pick-and-place per candidate (0.3-0.5 s for a 120-200-vertex Shirt planning
+mesh on one core), so it is meant for tens of candidates, not 500 (``max_candidates``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from medor_core.cloth_physics import (
+    MujocoClothWorld,
+    MujocoParams,
+    NothingToGrabError,
+    PrimitiveParams,
+    SimulationDivergedError,
+)
+from medor_core.types import ClothMesh, InvalidDataError, RolloutRequest, RolloutResult
+
+EDGE_REST = ("start", "rest")
+#: The model's physics timestep, s (the simulator's is 0.002): on the 6 tuning states ``area`` rho
+#: +0.25 against +0.31 and the NI of its pick +0.61 against +0.28, at 0.50 s a candidate against
+#: 0.92 (``bench/rank_dynamics.py --model mujoco --mujoco timestep=0.002``); Newton converges within
+#: 30 iterations at either.
+MODEL_TIMESTEP_S = 0.004
+#: |rest y| below this is a seam vertex (m): the simulator's garments have their seams at y = 0.
+SEAM_TOLERANCE_M = 1e-3
+
+
+@dataclass(frozen=True, eq=False)
+class ClothBody:
+    """A planning mesh as a cloth for ``MujocoClothWorld`` (a ``cloth_physics.ClothPattern``).
+
+    rest_positions: (V, 3) float64, the rest (as-worn) pose; faces: (F, 3) int64; layer: (V,) int8,
+    +1 front, -1 back, 0 on a seam."""
+
+    rest_positions: np.ndarray
+    faces: np.ndarray
+    layer: np.ndarray
+
+    @property
+    def num_vertices(self) -> int:
+        return int(self.rest_positions.shape[0])
+
+    @classmethod
+    def from_mesh(cls, mesh: ClothMesh, seam_tolerance: float = SEAM_TOLERANCE_M) -> ClothBody:
+        """Layers from the sign of the rest pose's y (see the module docstring); a mesh without a
+        rest pose uses its positions (then every vertex of a cloth lying flat is a seam vertex, and
+        every hinge gets a spring)."""
+        rest = (mesh.rest_positions if mesh.rest_positions is not None else mesh.positions).astype(np.float64)
+        y = rest[:, 1]
+        layer = np.where(np.abs(y) < seam_tolerance, 0, np.sign(y)).astype(np.int8)
+        return cls(rest_positions=rest, faces=mesh.faces.astype(np.int64), layer=layer)
+
+
+@dataclass(frozen=True)
+class PhysicsModelConfig:
+    """params: the cloth physics (the simulator's defaults but the timestep, ``MODEL_TIMESTEP_S``);
+    primitive: the pick-and-place (the executor's); edge_rest: ``start`` (stretch at rest in the
+    start pose) or ``rest`` (in the rest pose); max_candidates: larger requests are refused (each
+    candidate is a simulation)."""
+
+    params: MujocoParams = field(default_factory=lambda: MujocoParams(timestep=MODEL_TIMESTEP_S))
+    primitive: PrimitiveParams = field(default_factory=PrimitiveParams)
+    edge_rest: str = "start"
+    seam_tolerance: float = SEAM_TOLERANCE_M
+    max_candidates: int = 128
+
+    def __post_init__(self) -> None:
+        if self.edge_rest not in EDGE_REST:
+            raise ValueError(f"edge_rest: {self.edge_rest!r} is not one of {EDGE_REST}")
+        if self.max_candidates < 1:
+            raise ValueError(f"max_candidates: must be at least 1, got {self.max_candidates}")
+
+
+@dataclass(frozen=True)
+class CandidateCounts:
+    """What happened to the candidates of the last request: simulated to the end, no-ops (place =
+    pick, not simulated), missed (no cloth within reach: unchanged) and diverged (unchanged)."""
+
+    simulated: int = 0
+    noop: int = 0
+    missed: int = 0
+    diverged: int = 0
+
+
+class MujocoDynamics:
+    """dynamics_node's ``mujoco`` model: ``predict_request(RolloutRequest) -> RolloutResult``."""
+
+    def __init__(self, config: PhysicsModelConfig = PhysicsModelConfig()):
+        self.config = config
+        self.world = MujocoClothWorld(config.params)
+        self.last_counts = CandidateCounts()
+
+    def check(self, request: RolloutRequest) -> None:
+        """Raises InvalidDataError for a request beyond ``max_candidates``."""
+        if request.num_actions > self.config.max_candidates:
+            raise InvalidDataError(f"num_actions: {request.num_actions} exceeds the mujoco model's max_candidates "
+                                   f"{self.config.max_candidates} (one simulated pick-and-place each)")
+
+    def predict_request(self, request: RolloutRequest, should_stop=None) -> RolloutResult:
+        """(K, N, 3) final positions; the request's model step counts are not used (the primitive's
+        own control steps run). ``should_stop() -> bool``, asked before each candidate, ends the
+        call early with the remaining candidates unchanged (a node shutting down)."""
+        begin = time.perf_counter()
+        self.check(request)
+        mesh = request.mesh
+        body = ClothBody.from_mesh(mesh, self.config.seam_tolerance)
+        start = mesh.positions.astype(np.float64)
+        final = np.repeat(mesh.positions[None], request.num_actions, axis=0)
+        counts = dict(simulated=0, noop=0, missed=0, diverged=0)
+        for i, (pick, place) in enumerate(zip(request.picks.astype(np.float64), request.places.astype(np.float64))):
+            if should_stop is not None and should_stop():
+                break
+            if np.array_equal(pick, place):
+                counts["noop"] += 1
+                continue
+            self.load(body, start)
+            try:
+                self.world.pick_and_place(pick, place, self.config.primitive)
+            except NothingToGrabError:
+                counts["missed"] += 1
+            except SimulationDivergedError:
+                counts["diverged"] += 1
+            else:
+                final[i] = self.world.positions()
+                counts["simulated"] += 1
+        self.last_counts = CandidateCounts(**counts)
+        return RolloutResult(final_positions=final, compute_time_s=time.perf_counter() - begin)
+
+    def load(self, body: ClothBody, positions: np.ndarray) -> None:
+        """A fresh world at ``positions`` (at rest); with ``edge_rest`` ``start`` every flex edge rests
+        at its length there."""
+        self.world.load(body, positions)
+        if self.config.edge_rest == "start":
+            self.world.set_edge_rest_lengths(positions)
+
+    def close(self) -> None:
+        self.world.close()

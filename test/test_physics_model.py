@@ -1,0 +1,70 @@
+"""The mujoco dynamics model: the simulator's cloth physics on the planning mesh, candidate by candidate."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from medor_core.topology import edge_lengths, unique_edges
+from medor_core.types import ClothMesh, InvalidDataError, RolloutRequest
+from medor_dynamics.physics_model import ClothBody, MujocoDynamics, PhysicsModelConfig
+from medor_dynamics.predictor import RolloutPredictor, make_model
+from test_xpbd import flat_sheet
+
+
+@pytest.fixture(scope="module")
+def model():
+    dynamics = MujocoDynamics()
+    yield dynamics
+    dynamics.close()
+
+
+def test_layers_come_from_the_sign_of_the_rest_pose_y():
+    rest = np.array([[0, 0.02, 0], [0, -0.03, 0], [0, 0.0004, 0.1], [0.1, 0.0, 0.1]], np.float32)
+    mesh = ClothMesh(positions=rest, faces=np.array([[0, 2, 3], [1, 3, 2]]), rest_positions=rest)
+    np.testing.assert_array_equal(ClothBody.from_mesh(mesh).layer, [1, -1, 0, 0])
+
+
+def test_a_no_op_is_unchanged_a_pull_moves_the_corner_and_a_miss_changes_nothing(model):
+    sheet = flat_sheet(6, 0.1)
+    corner = sheet.positions[0].astype(np.float64)
+    off_cloth = corner + [-0.3, 0.0, 0.0]  # 30 cm beside the sheet: nothing to grab
+    picks = np.stack([corner, corner, off_cloth])
+    places = np.stack([corner, corner + [-0.05, 0.0, 0.03], off_cloth + [0.05, 0.0, 0.0]])
+    final = model.predict_request(RolloutRequest(mesh=sheet, picks=picks, places=places)).final_positions
+    assert final.shape == (3, 36, 3)
+    np.testing.assert_array_equal(final[0], sheet.positions)
+    np.testing.assert_array_equal(final[2], sheet.positions)
+    assert final[1, 0, 0] < corner[0] - 0.03, "the pulled corner did not follow the picker"
+    edges = unique_edges(sheet.faces)
+    stretch = edge_lengths(final[1], edges) / edge_lengths(sheet.positions, edges)
+    assert stretch.max() < 1.3, "the cloth tore rather than followed"
+    assert model.last_counts.simulated == 1 and model.last_counts.noop == 1 and model.last_counts.missed == 1
+
+
+def test_a_start_with_compressed_edges_stays_at_rest_only_with_start_edge_rest():
+    sheet = flat_sheet(6, 0.1)
+    squeezed = sheet.positions * np.array([0.9, 0.9, 1.0], np.float32)  # every edge 10 % short of its rest length
+    mesh = ClothMesh(positions=squeezed, faces=sheet.faces, rest_positions=sheet.positions)
+    drift = {}
+    for edge_rest in ("start", "rest"):
+        dynamics = MujocoDynamics(PhysicsModelConfig(edge_rest=edge_rest))
+        dynamics.load(ClothBody.from_mesh(mesh), squeezed.astype(np.float64))
+        dynamics.world.settle(0.3)
+        drift[edge_rest] = np.linalg.norm(dynamics.world.positions() - squeezed, axis=1).mean()
+        dynamics.close()
+    assert drift["start"] < 0.001 < drift["rest"], drift
+
+
+def test_the_predictor_serves_it_and_refuses_more_than_max_candidates_or_stops_early():
+    predictor = RolloutPredictor(make_model("mujoco", physics=PhysicsModelConfig(max_candidates=2)))
+    sheet = flat_sheet(5, 0.08)
+    corner = sheet.positions[0]
+    request = RolloutRequest(mesh=sheet, picks=np.stack([corner, corner]), places=np.stack([corner, corner + 0.02]))
+    assert predictor(request).final_positions.shape == (2, 25, 3)
+    with pytest.raises(InvalidDataError, match="max_candidates 2"):
+        predictor.check(RolloutRequest(mesh=sheet, picks=np.zeros((3, 3)), places=np.ones((3, 3))))
+    stopped = predictor(request, should_stop=lambda: True)
+    np.testing.assert_array_equal(stopped.final_positions, np.repeat(sheet.positions[None], 2, 0))
+    with pytest.raises(ValueError, match="compile"):
+        make_model("mujoco", compile=True)
