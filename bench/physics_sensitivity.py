@@ -33,6 +33,7 @@ from scipy.stats import spearmanr
 from tqdm import tqdm
 
 from fit_xpbd_ranking import load_outcomes
+from medor_core.cloth_physics import hinge_springs
 from medor_core.topology import hinges
 from medor_core.types import EpisodeRequest
 from medor_planner.planner import FLATTENING_REWARDS, PlannerConfig, score
@@ -53,24 +54,11 @@ def springs_by_angle(rest: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, n
     """(H, 2) opposite-vertex pairs and (H,) flat rest lengths of the hinges bent less than
     MAX_REST_BEND_DEG in the rest pose (``world.bending_springs`` with an angle for the layers)."""
     p = rest.astype(np.float64)
-    a, b, c, d = hinges(faces).T
+    rows = hinges(faces)
+    a, b, c, d = rows.T
     n1, n2 = np.cross(p[b] - p[a], p[c] - p[a]), np.cross(p[d] - p[a], p[b] - p[a])
     cosine = (n1 * n2).sum(axis=1) / (np.linalg.norm(n1, axis=1) * np.linalg.norm(n2, axis=1))
-    keep = cosine > np.cos(np.radians(MAX_REST_BEND_DEG))
-    a, b, c, d = a[keep], b[keep], c[keep], d[keep]
-
-    def length(i, j):
-        return np.linalg.norm(p[i] - p[j], axis=1)
-
-    ab = length(a, b)
-
-    def apex(ac, bc):
-        x = (ac ** 2 - bc ** 2 + ab ** 2) / (2 * ab)
-        return x, np.sqrt(np.maximum(ac ** 2 - x ** 2, 0.0))
-
-    xc, yc = apex(length(a, c), length(b, c))
-    xd, yd = apex(length(a, d), length(b, d))
-    return np.column_stack([c, d]), np.hypot(xc - xd, yc + yd)
+    return hinge_springs(p, rows[cosine > np.cos(np.radians(MAX_REST_BEND_DEG))])
 
 
 class AngleRuleWorld(MujocoClothWorld):

@@ -7,7 +7,8 @@ import pytest
 
 from medor_core.topology import edge_lengths, unique_edges
 from medor_core.types import ClothMesh, InvalidDataError, RolloutRequest
-from medor_dynamics.physics_model import ClothBody, MujocoDynamics, PhysicsModelConfig
+from medor_core.cloth_physics import MujocoParams
+from medor_dynamics.physics_model import MODEL_TIMESTEP_S, ClothBody, MujocoDynamics, PhysicsModelConfig
 from medor_dynamics.predictor import RolloutPredictor, make_model
 from test_xpbd import flat_sheet
 
@@ -47,8 +48,9 @@ def test_a_start_with_compressed_edges_stays_at_rest_only_with_start_edge_rest()
     squeezed = sheet.positions * np.array([0.9, 0.9, 1.0], np.float32)  # every edge 10 % short of its rest length
     mesh = ClothMesh(positions=squeezed, faces=sheet.faces, rest_positions=sheet.positions)
     drift = {}
+    no_bending = MujocoParams(timestep=MODEL_TIMESTEP_S, bending_stiffness=0.0)  # the squeeze shortens the springs too
     for edge_rest in ("start", "rest"):
-        dynamics = MujocoDynamics(PhysicsModelConfig(edge_rest=edge_rest))
+        dynamics = MujocoDynamics(PhysicsModelConfig(params=no_bending, edge_rest=edge_rest))
         dynamics.load(ClothBody.from_mesh(mesh), squeezed.astype(np.float64))
         dynamics.world.settle(0.3)
         drift[edge_rest] = np.linalg.norm(dynamics.world.positions() - squeezed, axis=1).mean()

@@ -135,11 +135,19 @@ def bending_springs(garment: ClothPattern) -> tuple[np.ndarray, np.ndarray]:
     lengths: the rest pose of a garment is inflated, its flat pattern is the rest state of the
     cloth). Edges on a seam (the two triangles on different layers) get none: the flat rest pose of a
     seam is folded, sewn layers lying on each other."""
-    p = garment.rest_positions.astype(np.float64)
     layer = garment.layer.astype(np.int64)
-    a, b, c, d = hinges(garment.faces).T
+    rows = hinges(garment.faces)
+    a, b, c, d = rows.T
     same_layer = np.sign(layer[a] + layer[b] + layer[c]) == np.sign(layer[a] + layer[b] + layer[d])
-    a, b, c, d = a[same_layer], b[same_layer], c[same_layer], d[same_layer]
+    return hinge_springs(garment.rest_positions, rows[same_layer])
+
+
+def hinge_springs(rest_positions: np.ndarray, hinge_rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Springs across the given (H, 4) hinges (a, b: the shared edge; c, d: the opposite vertices,
+    ``topology.hinges``): (H, 2) pairs (c, d) and (H,) float64 distances of c and d with the two
+    triangles unfolded flat, from the edge lengths of (V, 3) ``rest_positions``."""
+    p = rest_positions.astype(np.float64)
+    a, b, c, d = np.asarray(hinge_rows, np.int64).reshape(-1, 4).T
 
     def length(i, j):
         return np.linalg.norm(p[i] - p[j], axis=1)
