@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import subprocess
 import sys
@@ -36,21 +37,31 @@ def call(executor, client, request, timeout=60.0):
     return future.result()
 
 
-def test_dynamics_node_answers_and_refuses_bad_requests(node_process, ros_context):
+@contextlib.contextmanager
+def rollouts_client(ros_context, name: str):
+    """(executor, client) of /medor/predict_rollouts on a node of its own, once the service is up."""
     import rclpy
     from medor_msgs.srv import PredictRollouts
     from rclpy.executors import SingleThreadedExecutor
 
-    from medor_core import codecs
-    from medor_core.types import RolloutRequest
-    from test_xpbd import flat_sheet
-
-    node = rclpy.create_node("test_dynamics_node", context=ros_context)
+    node = rclpy.create_node(name, context=ros_context)
     executor = SingleThreadedExecutor(context=ros_context)
     executor.add_node(node)
     try:
         client = node.create_client(PredictRollouts, "/medor/predict_rollouts")
         assert client.wait_for_service(timeout_sec=60.0)
+        yield executor, client
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+
+
+def test_dynamics_node_answers_and_refuses_bad_requests(node_process, ros_context):
+    from medor_core import codecs
+    from medor_core.types import RolloutRequest
+    from test_xpbd import flat_sheet
+
+    with rollouts_client(ros_context, "test_dynamics_node") as (executor, client):
         sheet = flat_sheet(6, 0.1)
         request = RolloutRequest(mesh=sheet, picks=sheet.positions[[0, 5, 10]], places=sheet.positions[[0, 5, 10]] + 0.03)
         result = codecs.rollout_result_from_response(call(executor, client, codecs.rollout_request_to_msg(request)))
@@ -82,9 +93,6 @@ def test_dynamics_node_answers_and_refuses_bad_requests(node_process, ros_contex
             response = call(executor, client, message)
             assert not response.success and reason in response.error, response.error
         assert node_process.poll() is None, "dynamics_node died on a bad request"
-    finally:
-        executor.shutdown()
-        node.destroy_node()
 
 
 def test_a_missing_checkpoint_fails_at_start_up_naming_the_file(tmp_path):
@@ -111,35 +119,26 @@ def test_compile_with_the_xpbd_model_fails_at_start_up_naming_the_parameter():
 
 
 def test_the_mujoco_model_simulates_each_candidate_and_refuses_more_than_its_maximum(ros_context):
-    import rclpy
-    from medor_msgs.srv import PredictRollouts
-    from rclpy.executors import SingleThreadedExecutor
-
     from medor_core import codecs
     from medor_core.types import RolloutRequest
     from test_xpbd import flat_sheet
 
     process = subprocess.Popen(node_command() + ["-p", "model:=mujoco", "-p", "mujoco_max_candidates:=3"],
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    node = rclpy.create_node("test_dynamics_node_mujoco", context=ros_context)
-    executor = SingleThreadedExecutor(context=ros_context)
-    executor.add_node(node)
     try:
-        client = node.create_client(PredictRollouts, "/medor/predict_rollouts")
-        assert client.wait_for_service(timeout_sec=60.0)
-        sheet = flat_sheet(6, 0.1)
-        corner = sheet.positions[0].astype(np.float64)
-        places = np.stack([corner, corner + [-0.04, 0.0, 0.02]])  # a no-op, then a pull outward
-        request = RolloutRequest(mesh=sheet, picks=np.stack([corner, corner]), places=places)
-        result = codecs.rollout_result_from_response(call(executor, client, codecs.rollout_request_to_msg(request)))
-        assert result.final_positions.shape == (2, 36, 3)
-        np.testing.assert_array_equal(result.final_positions[0], sheet.positions)
-        assert result.final_positions[1, 0, 0] < corner[0] - 0.02, "the pulled corner did not follow the picker"
-        many = RolloutRequest(mesh=sheet, picks=np.repeat(corner[None], 4, 0), places=np.repeat(places[1:], 4, 0))
-        response = call(executor, client, codecs.rollout_request_to_msg(many))
-        assert not response.success and "max_candidates 3" in response.error, response.error
-        assert process.poll() is None
+        with rollouts_client(ros_context, "test_dynamics_node_mujoco") as (executor, client):
+            sheet = flat_sheet(6, 0.1)
+            corner = sheet.positions[0].astype(np.float64)
+            places = np.stack([corner, corner + [-0.04, 0.0, 0.02]])  # a no-op, then a pull outward
+            request = RolloutRequest(mesh=sheet, picks=np.stack([corner, corner]), places=places)
+            response = call(executor, client, codecs.rollout_request_to_msg(request))
+            result = codecs.rollout_result_from_response(response)
+            assert result.final_positions.shape == (2, 36, 3)
+            np.testing.assert_array_equal(result.final_positions[0], sheet.positions)
+            assert result.final_positions[1, 0, 0] < corner[0] - 0.02, "the pulled corner did not follow the picker"
+            many = RolloutRequest(mesh=sheet, picks=np.repeat(corner[None], 4, 0), places=np.repeat(places[1:], 4, 0))
+            response = call(executor, client, codecs.rollout_request_to_msg(many))
+            assert not response.success and "max_candidates 3" in response.error, response.error
+            assert process.poll() is None
     finally:
-        executor.shutdown()
-        node.destroy_node()
         stop_process(process)

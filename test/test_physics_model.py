@@ -53,9 +53,10 @@ def test_a_start_with_compressed_edges_stays_at_rest_only_with_start_edge_rest()
         dynamics = MujocoDynamics(PhysicsModelConfig(params=no_bending, edge_rest=edge_rest))
         dynamics.load(ClothBody.from_mesh(mesh), squeezed.astype(np.float64))
         dynamics.world.settle(0.3)
-        drift[edge_rest] = np.linalg.norm(dynamics.world.positions() - squeezed, axis=1).mean()
+        # horizontal: both settle ~1 mm onto the table (contact margin), only "rest" spreads out
+        drift[edge_rest] = np.linalg.norm(dynamics.world.positions()[:, :2] - squeezed[:, :2], axis=1).mean()
         dynamics.close()
-    assert drift["start"] < 0.001 < drift["rest"], drift
+    assert drift["start"] < 0.0005 and drift["rest"] > 0.003, drift
 
 
 def test_the_predictor_serves_it_and_refuses_more_than_max_candidates_or_stops_early():
