@@ -1,16 +1,16 @@
 """How well a dynamics model ranks simulated candidates: the planner's view of prediction quality.
 
 Reads candidate sets simulated from start states (``bench/probe_actions.py --save-outcomes``) and
-rolls every candidate forward with a dynamics_node model (``--model xpbd`` with
-``--xpbd-params-file``, ``--model gnn --checkpoint``, or ``--model mujoco`` with ``--mujoco
-NAME=VALUE`` overrides of its ``MujocoParams`` and ``--edge-rest``); per flattening reward it prints the mean
-over the states of Spearman's rho between the reward of the prediction and the simulated NI, and
-the mean NI of the candidate that reward picks (one greedy step of the Oracle with this model),
-beside the best NI among the candidates (a perfect model). Seconds per state set, not minutes:
-model selection can use it where a loop evaluation would take an hour.
+rolls every candidate forward with a dynamics_node model (``--model xpbd`` with ``--xpbd-params-
+file``, ``--model gnn --checkpoint``, or ``--model mujoco`` with ``--mujoco NAME=VALUE`` overrides
+of the model's ``MujocoParams`` and ``--edge-rest``); per flattening reward it prints the mean over
+the states of Spearman's rho between the reward of the prediction and the simulated NI, and the mean
+NI of the candidate that reward picks (one greedy step of the Oracle with this model), beside the
+best NI among the candidates (a perfect model). Seconds per state set, not minutes: model selection
+can use it where a loop evaluation would take an hour.
 
 Usage: .venv/bin/python bench/rank_dynamics.py --outcomes runs/probe-test-shirt-outcomes.npz
---model gnn --checkpoint models/gnn_cpu.pt   (or --model mujoco [--mujoco timestep=0.004])
+--model gnn --checkpoint models/gnn_cpu.pt   (or --model mujoco [--mujoco timestep=0.002])
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from fit_xpbd_ranking import load_outcomes, score_model
-from medor_core.cloth_physics import MujocoParams, mujoco_overrides
+from medor_core.cloth_physics import mujoco_overrides
 from medor_dynamics.physics_model import EDGE_REST, PhysicsModelConfig
 from medor_dynamics.predictor import MODELS, make_model
 
@@ -42,8 +42,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     sets = [s for path in args.outcomes for s in load_outcomes(path)]
-    physics = PhysicsModelConfig(params=dataclasses.replace(MujocoParams(), **mujoco_overrides(args.mujoco)),
-                                 edge_rest=args.edge_rest, max_candidates=max(len(s.ni) for s in sets))
+    params = dataclasses.replace(PhysicsModelConfig().params, **mujoco_overrides(args.mujoco))
+    physics = PhysicsModelConfig(params=params, edge_rest=args.edge_rest, max_candidates=max(len(s.ni) for s in sets))
     model = make_model(args.model, checkpoint=args.checkpoint, xpbd_params_file=args.xpbd_params_file,
                        physics=physics)
     begin = time.perf_counter()

@@ -14,8 +14,8 @@ the simulated NI of 40 candidates each):
 - **layers from the rest pose** (``ClothBody.from_mesh``): a garment's rest pose has its front
   layer at +y and its back layer at -y, sewn at y = 0, so ``layer = sign(rest y)`` (0 within
   ``seam_tolerance``); the bending springs then skip the seams as the simulator's do. Bending
-  springs across the seams, resting unfolded flat, push the sewn layers apart: drift 34-91 mm a
-  vertex, rho -0.04. On the Oracle's planning meshes the derived layers equal the simulator's;
+  springs across the seams, resting unfolded flat, push the sewn layers apart: drift 20-91 mm a
+  vertex, rho -0.10. On the Oracle's planning meshes the derived layers equal the simulator's;
 - **stretch at rest in the start pose** (``edge_rest="start"``): each flex edge rests at its
   length in the start state. A planning edge spans a curved stretch of the dense cloth, so its
   chord is shorter than its rest length, and the stretch equalities would push the cloth out:
