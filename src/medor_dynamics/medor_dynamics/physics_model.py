@@ -125,8 +125,9 @@ class MujocoDynamics:
                                    f"{self.config.max_candidates} (one simulated pick-and-place each)")
 
     def predict_request(self, request: RolloutRequest, should_stop=None) -> RolloutResult:
-        """(K, N, 3) final positions; the request's model step counts are not used (the primitive's
-        own control steps run). ``should_stop() -> bool``, asked before each candidate, ends the
+        """(K, N, 3) final positions. Each pick is grasped as the executor grasps it (the nearest
+        cloth within reach), so ``pick_vertices`` and the model step counts of the request are not
+        used (the primitive's own control steps run). ``should_stop() -> bool``, asked before each candidate, ends the
         call early with the remaining candidates unchanged (a node shutting down)."""
         begin = time.perf_counter()
         self.check(request)
