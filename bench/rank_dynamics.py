@@ -1,13 +1,13 @@
 """How well a dynamics model ranks simulated candidates: the planner's view of prediction quality.
 
 Reads candidate sets simulated from start states (``bench/probe_actions.py --save-outcomes``) and
-rolls every candidate forward with a dynamics_node model (``--model xpbd`` with ``--xpbd-params-
-file``, ``--model gnn --checkpoint``, or ``--model mujoco`` with ``--mujoco NAME=VALUE`` overrides
-of the model's ``MujocoParams`` and ``--edge-rest``); per flattening reward it prints the mean over
-the states of Spearman's rho between the reward of the prediction and the simulated NI, and the mean
-NI of the candidate that reward picks (one greedy step of the Oracle with this model), beside the
-best NI among the candidates (a perfect model). Seconds per state set, not minutes: model selection
-can use it where a loop evaluation would take an hour.
+rolls every candidate forward with a dynamics_node model (``--model xpbd`` with
+``--xpbd-params-file``, ``--model gnn --checkpoint``, or ``--model mujoco`` with ``--mujoco
+NAME=VALUE`` overrides of the model's ``MujocoParams`` and ``--edge-rest``); per flattening reward
+it prints the mean over the states of Spearman's rho between the reward of the prediction and the
+simulated NI, and the mean NI of the candidate that reward picks (one greedy step of the Oracle with
+this model), beside the best NI among the candidates (a perfect model). Seconds per state set, not
+minutes: model selection can use it where a loop evaluation would take an hour.
 
 Usage: .venv/bin/python bench/rank_dynamics.py --outcomes runs/probe-test-shirt-outcomes.npz
 --model gnn --checkpoint models/gnn_cpu.pt   (or --model mujoco [--mujoco timestep=0.002])
