@@ -416,11 +416,9 @@ class MujocoClothWorld(ClothWorld):
         cloth loaded there is at rest in stretch. Bending springs keep their rest lengths."""
         import mujoco
 
-        positions = np.asarray(positions, np.float64)
         model = self._model
-        ends = model.flex_edge[model.flex_edgeadr[0]:model.flex_edgeadr[0] + model.flex_edgenum[0]] - self._vertex_start
-        model.flexedge_length0[model.flex_edgeadr[0]:model.flex_edgeadr[0] + model.flex_edgenum[0]] = \
-            np.linalg.norm(positions[ends[:, 0]] - positions[ends[:, 1]], axis=1)
+        flex_edges = slice(model.flex_edgeadr[0], model.flex_edgeadr[0] + model.flex_edgenum[0])
+        model.flexedge_length0[flex_edges] = edge_lengths(positions, model.flex_edge[flex_edges] - self._vertex_start)
         self._rest_lengths = edge_lengths(positions, self._edges)
         mujoco.mj_forward(model, self._data)
 

@@ -59,29 +59,27 @@ def make_model(kind: str, checkpoint: str = "", device: str = "cpu", compile: bo
     categories get their fitted parameters (a ``CategoryModels``). A bad file fails here, naming the
     file and field. ``physics`` (model mujoco): a ``physics_model.PhysicsModelConfig`` (default: the
     simulator's physics and primitive)."""
+    if kind not in MODELS:
+        raise ValueError(f"model: {kind!r} is not one of {MODELS}")
+    if compile and kind != "gnn":
+        raise ValueError(f"compile: only model 'gnn' is compiled; use compile false with {kind!r}")
     if kind == "mujoco":
-        if compile:
-            raise ValueError("compile: only model 'gnn' is compiled; use compile false with 'mujoco'")
         from medor_dynamics.physics_model import MujocoDynamics, PhysicsModelConfig
 
         return MujocoDynamics(physics or PhysicsModelConfig())
     if kind == "xpbd":
-        if compile:
-            raise ValueError("compile: only model 'gnn' is compiled; use compile false with 'xpbd'")
         if xpbd_params_file:
             from medor_dynamics.calibrate import load_calibration
 
             table = load_calibration(resolve_xpbd_params_file(xpbd_params_file))
             return CategoryModels(XpbdModel(), {category: XpbdModel(params) for category, params in table.items()})
         return XpbdModel()
-    if kind == "gnn":
-        if not checkpoint:
-            raise ValueError("model 'gnn' needs the checkpoint parameter (a model.pt of medor-train-dynamics)")
-        model = load_checkpoint(checkpoint, device)
-        if compile:
-            model.enable_compile()
-        return model
-    raise ValueError(f"model: {kind!r} is not one of {MODELS}")
+    if not checkpoint:  # gnn
+        raise ValueError("model 'gnn' needs the checkpoint parameter (a model.pt of medor-train-dynamics)")
+    model = load_checkpoint(checkpoint, device)
+    if compile:
+        model.enable_compile()
+    return model
 
 
 @dataclass(frozen=True)
