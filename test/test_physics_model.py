@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from medor_core.cloth_physics import MujocoParams
 from medor_core.topology import edge_lengths, unique_edges
 from medor_core.types import ClothMesh, InvalidDataError, RolloutRequest
-from medor_core.cloth_physics import MujocoParams
 from medor_dynamics.physics_model import MODEL_TIMESTEP_S, ClothBody, MujocoDynamics, PhysicsModelConfig
 from medor_dynamics.predictor import RolloutPredictor, make_model
 from test_xpbd import flat_sheet

@@ -10,12 +10,11 @@ global attribute of Battaglia et al.'s GN block: started from the mean and max o
 nodes, fed to every node update and updated from the new nodes in every block, so a pull reaches
 the whole garment within one model step (5 message-passing steps on the 2.5 cm planning mesh reach
 12.5 cm; a stiff crumpled garment is lifted whole). The decoder predicts each node's acceleration;
-integration is semi-implicit Euler over ``dt`` = 0.05 s (``integrate``; training's targets come
-from its inverse, ``acceleration_of``), and the picked node follows the picker kinematically
-(Algorithm 1). The feature layout is the
-model's own (``features``): training builds its inputs with it, never by patching columns.
-Input and output normalisation statistics are buffers of the model, so they travel in its
-checkpoint.
+integration is semi-implicit Euler over ``dt`` = 0.05 s (``integrate``; training's targets come from
+its inverse, ``acceleration_of``), and the picked node follows the picker kinematically
+(Algorithm 1). The feature layout is the model's own (``features``): training builds its inputs with
+it, never by patching columns. Input and output normalisation statistics are buffers of the model,
+so they travel in its checkpoint.
 
 Rollouts (``step``) run the network in the rollout dtype with weights of that dtype (pure bfloat16,
 not autocast), and through ``torch.compile`` after ``enable_compile()``: on a 2-core CPU the

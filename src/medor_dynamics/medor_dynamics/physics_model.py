@@ -127,8 +127,9 @@ class MujocoDynamics:
     def predict_request(self, request: RolloutRequest, should_stop=None) -> RolloutResult:
         """(K, N, 3) final positions. Each pick is grasped as the executor grasps it (the nearest
         cloth within reach), so ``pick_vertices`` and the model step counts of the request are not
-        used (the primitive's own control steps run). ``should_stop() -> bool``, asked before each candidate, ends the
-        call early with the remaining candidates unchanged (a node shutting down)."""
+        used (the primitive's own control steps run). ``should_stop() -> bool``, asked before each
+        candidate, ends the call early with the remaining candidates unchanged (a node shutting
+        down)."""
         begin = time.perf_counter()
         self.check(request)
         mesh = request.mesh

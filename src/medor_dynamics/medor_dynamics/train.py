@@ -18,7 +18,8 @@ sub-batch holds samples of one trajectory (one mesh, so one disjoint graph); a b
 by a random angle (``yaw_augmentation``); the network's forward runs in bfloat16 autocast where the
 CPU multiplies bfloat16 natively (``native_bfloat16``: there its matrix products are 4-5x faster;
 elsewhere bfloat16 is emulated and a batch took 8x as long as in float32, measured on an AVX2-only
-AMD EPYC). Adam (paper: lr 1e-4, batch 16), ReduceLROnPlateau on the validation error (VCD: factor 0.8, patience 3).
+AMD EPYC). Adam (paper: lr 1e-4, batch 16), ReduceLROnPlateau on the validation error (VCD: factor
+0.8, patience 3).
 
 Data: one or several ``medor-collect`` directories, any categories (the paper trains one model for
 all). Held out: the first ``validation_fraction`` of each category's trajectories in each directory
