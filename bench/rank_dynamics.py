@@ -39,11 +39,13 @@ def main() -> None:
                         help="MujocoParams overrides of --model mujoco (e.g. timestep=0.004 iterations=30)")
     parser.add_argument("--edge-rest", default=PhysicsModelConfig.edge_rest, choices=EDGE_REST,
                         help="--model mujoco: stretch at rest in the start pose or in the rest pose")
+    parser.add_argument("--workers", type=int, default=1, help="--model mujoco: threads simulating candidates")
     args = parser.parse_args()
     torch.set_num_threads(1)
     sets = [s for path in args.outcomes for s in load_outcomes(path)]
     params = dataclasses.replace(PhysicsModelConfig().params, **mujoco_overrides(args.mujoco))
-    physics = PhysicsModelConfig(params=params, edge_rest=args.edge_rest, max_candidates=max(len(s.ni) for s in sets))
+    physics = PhysicsModelConfig(params=params, edge_rest=args.edge_rest, max_candidates=max(len(s.ni) for s in sets),
+                                 workers=args.workers)
     model = make_model(args.model, checkpoint=args.checkpoint, xpbd_params_file=args.xpbd_params_file,
                        physics=physics)
     begin = time.perf_counter()

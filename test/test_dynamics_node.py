@@ -118,12 +118,13 @@ def test_compile_with_the_xpbd_model_fails_at_start_up_naming_the_parameter():
     assert result.returncode == 2 and "compile: only model 'gnn'" in result.stderr
 
 
-def test_the_mujoco_model_simulates_each_candidate_and_refuses_more_than_its_maximum(ros_context):
+def test_the_mujoco_model_simulates_each_candidate_on_two_workers_and_refuses_more_than_its_maximum(ros_context):
     from medor_core import codecs
     from medor_core.types import RolloutRequest
     from test_xpbd import flat_sheet
 
-    process = subprocess.Popen(node_command() + ["-p", "model:=mujoco", "-p", "mujoco_max_candidates:=3"],
+    process = subprocess.Popen(node_command() + ["-p", "model:=mujoco", "-p", "mujoco_max_candidates:=3",
+                                                 "-p", "mujoco_workers:=2"],
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         with rollouts_client(ros_context, "test_dynamics_node_mujoco") as (executor, client):

@@ -71,3 +71,24 @@ def test_the_predictor_serves_it_and_refuses_more_than_max_candidates_or_stops_e
     np.testing.assert_array_equal(stopped.final_positions, np.repeat(sheet.positions[None], 2, 0))
     with pytest.raises(ValueError, match="compile"):
         make_model("mujoco", compile=True)
+
+
+def test_workers_simulate_the_same_candidates_as_one_and_stop_early(model):
+    sheet = flat_sheet(6, 0.1)
+    corners = sheet.positions[[0, 5, 30, 35]].astype(np.float64)
+    directions = np.array([[-1.0, -1.0, 0.5], [1.0, -1.0, 0.5], [-1.0, 1.0, 0.5], [1.0, 1.0, 0.5]])
+    picks = np.concatenate([corners, corners[:1], corners[:1] + [-0.3, 0.0, 0.0]])  # + a no-op and a miss
+    places = np.concatenate([corners + 0.04 * directions, corners[:1], corners[:1] + [-0.25, 0.0, 0.0]])
+    request = RolloutRequest(mesh=sheet, picks=picks, places=places)
+    alone = model.predict_request(request).final_positions
+    threaded = MujocoDynamics(PhysicsModelConfig(workers=2))
+    try:
+        np.testing.assert_array_equal(threaded.predict_request(request).final_positions, alone)
+        assert (threaded.last_counts.simulated, threaded.last_counts.noop, threaded.last_counts.missed) == (4, 1, 1)
+        stopped = threaded.predict_request(request, should_stop=lambda: True)
+        np.testing.assert_array_equal(stopped.final_positions, np.repeat(sheet.positions[None], 6, 0))
+        assert threaded.last_counts.simulated == 0
+    finally:
+        threaded.close()
+    with pytest.raises(ValueError, match="workers"):
+        PhysicsModelConfig(workers=0)

@@ -7,6 +7,7 @@ dynamics_node:
     xpbd_params_file: xpbd_calibrated.yaml  # model xpbd: medor-calibrate-xpbd output (a path, or a file
                          # name of share/medor_dynamics/config); "": XpbdParams defaults
     mujoco_max_candidates: 128  # model mujoco: larger requests are refused (0.3-1 s a candidate)
+    mujoco_workers: 1    # model mujoco: threads simulating candidates side by side, one core each
     device: cpu          # cpu | cuda
     dtype: float32       # float32 | bfloat16 | float64
     chunk_size: 512

@@ -46,6 +46,8 @@ PARAMETERS = [
                   "medor-calibrate-xpbd (a path, or a file name of share/medor_dynamics/config); empty: the defaults"),
     ParameterSpec("mujoco_max_candidates", 128, "model mujoco: larger requests are refused (one simulated "
                   "pick-and-place, 0.3-1 s, per candidate)", low=1, high=4096),
+    ParameterSpec("mujoco_workers", 1, "model mujoco: threads simulating candidates side by side, one core "
+                  "each (the result does not depend on it)", low=1, high=256),
     ParameterSpec("device", "cpu", "torch device", choices=("cpu", "cuda")),
     ParameterSpec("dtype", "float32", "rollout dtype", choices=("float32", "bfloat16", "float64")),
     ParameterSpec("chunk_size", 512, "candidates rolled out together", low=1, high=4096),
@@ -74,7 +76,8 @@ class DynamicsNode(Node):
         torch.set_num_threads(values["torch_threads"])
         model = make_model(values["model"], values["checkpoint"], values["device"], values["compile"],
                            values["xpbd_params_file"],
-                           PhysicsModelConfig(max_candidates=values["mujoco_max_candidates"]))
+                           PhysicsModelConfig(max_candidates=values["mujoco_max_candidates"],
+                                              workers=values["mujoco_workers"]))
         config = RolloutConfig(pull_steps=values["pull_steps"], settle_steps=values["settle_steps"],
                                chunk_size=values["chunk_size"], device=values["device"], dtype=values["dtype"])
         limits = PredictorLimits(max_actions=values["max_actions"], max_vertices=values["max_vertices"],
@@ -110,7 +113,8 @@ class DynamicsNode(Node):
         return codecs.rollout_result_to_response(result, response)
 
     def destroy_node(self):
-        self.worker.stop()
+        self.worker.stop()  # joined: no request runs after it
+        self.predictor.close()
         return super().destroy_node()
 
 

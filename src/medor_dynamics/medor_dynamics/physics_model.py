@@ -24,12 +24,17 @@ the simulated NI of 40 candidates each):
   garment stores (and releases when it lands open) stays.
 
 Cost: one simulated pick-and-place per candidate (0.3-0.5 s for a 120-200-vertex Shirt planning
-mesh on one core), so it is meant for tens of candidates, not 500 (``max_candidates``).
+mesh on one core), so it is meant for tens of candidates, not 500 (``max_candidates``). With
+``workers`` > 1 the candidates are shared among that many threads, each with a MuJoCo world of its
+own: MuJoCo's Python bindings release the GIL in ``mj_step``, where the time goes. Each candidate
+starts from a freshly loaded world, so the result does not depend on ``workers``.
 """
 
 from __future__ import annotations
 
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -84,19 +89,22 @@ class PhysicsModelConfig:
     """params: the cloth physics (the simulator's defaults but the timestep, ``MODEL_TIMESTEP_S``);
     primitive: the pick-and-place (the executor's); edge_rest: ``start`` (stretch at rest in the
     start pose) or ``rest`` (in the rest pose); max_candidates: larger requests are refused (each
-    candidate is a simulation)."""
+    candidate is a simulation); workers: threads simulating candidates side by side (one core each)."""
 
     params: MujocoParams = field(default_factory=lambda: MujocoParams(timestep=MODEL_TIMESTEP_S))
     primitive: PrimitiveParams = field(default_factory=PrimitiveParams)
     edge_rest: str = "start"
     seam_tolerance: float = SEAM_TOLERANCE_M
     max_candidates: int = 128
+    workers: int = 1
 
     def __post_init__(self) -> None:
         if self.edge_rest not in EDGE_REST:
             raise ValueError(f"edge_rest: {self.edge_rest!r} is not one of {EDGE_REST}")
         if self.max_candidates < 1:
             raise ValueError(f"max_candidates: must be at least 1, got {self.max_candidates}")
+        if self.workers < 1:
+            raise ValueError(f"workers: must be at least 1, got {self.workers}")
 
 
 @dataclass(frozen=True)
@@ -115,8 +123,14 @@ class MujocoDynamics:
 
     def __init__(self, config: PhysicsModelConfig = PhysicsModelConfig()):
         self.config = config
-        self.world = MujocoClothWorld(config.params)
+        self.worlds = [MujocoClothWorld(config.params) for _ in range(config.workers)]
+        self.pool = ThreadPoolExecutor(config.workers, "mujoco-candidates") if config.workers > 1 else None
         self.last_counts = CandidateCounts()
+
+    @property
+    def world(self) -> MujocoClothWorld:
+        """The first worker's world (the only one with ``workers`` = 1)."""
+        return self.worlds[0]
 
     def check(self, request: RolloutRequest) -> None:
         """Raises InvalidDataError for a request beyond ``max_candidates``."""
@@ -136,32 +150,51 @@ class MujocoDynamics:
         body = ClothBody.from_mesh(mesh, self.config.seam_tolerance)
         start = mesh.positions.astype(np.float64)
         final = np.repeat(mesh.positions[None], request.num_actions, axis=0)
-        counts = dict(simulated=0, noop=0, missed=0, diverged=0)
-        for i, (pick, place) in enumerate(zip(request.picks.astype(np.float64), request.places.astype(np.float64))):
-            if should_stop is not None and should_stop():
-                break
-            if np.array_equal(pick, place):
-                counts["noop"] += 1
-                continue
-            self.load(body, start)
-            try:
-                self.world.pick_and_place(pick, place, self.config.primitive)
-            except NothingToGrabError:
-                counts["missed"] += 1
-            except SimulationDivergedError:
-                counts["diverged"] += 1
-            else:
-                final[i] = self.world.positions()
-                counts["simulated"] += 1
-        self.last_counts = CandidateCounts(**counts)
+        picks, places = request.picks.astype(np.float64), request.places.astype(np.float64)
+        status = [""] * request.num_actions  # "" = not run (stopped)
+        next_candidate = iter(range(request.num_actions))
+        take = threading.Lock()
+
+        def simulate(world: MujocoClothWorld) -> None:
+            """Candidates in turn until none is left, in ``world`` (one thread's own)."""
+            while True:
+                with take:
+                    i = next(next_candidate, None)
+                if i is None or (should_stop is not None and should_stop()):
+                    return
+                if np.array_equal(picks[i], places[i]):
+                    status[i] = "noop"
+                    continue
+                self.load(body, start, world)
+                try:
+                    world.pick_and_place(picks[i], places[i], self.config.primitive)
+                except NothingToGrabError:
+                    status[i] = "missed"
+                except SimulationDivergedError:
+                    status[i] = "diverged"
+                else:
+                    final[i] = world.positions()
+                    status[i] = "simulated"
+
+        if self.pool is None:
+            simulate(self.world)
+        else:
+            for job in [self.pool.submit(simulate, world) for world in self.worlds]:
+                job.result()
+        self.last_counts = CandidateCounts(**{name: status.count(name)
+                                              for name in ("simulated", "noop", "missed", "diverged")})
         return RolloutResult(final_positions=final, compute_time_s=time.perf_counter() - begin)
 
-    def load(self, body: ClothBody, positions: np.ndarray) -> None:
-        """A fresh world at ``positions`` (at rest); with ``edge_rest`` ``start`` every flex edge rests
-        at its length there."""
-        self.world.load(body, positions)
+    def load(self, body: ClothBody, positions: np.ndarray, world: MujocoClothWorld | None = None) -> None:
+        """A fresh ``world`` (default: the first) at ``positions`` (at rest); with ``edge_rest``
+        ``start`` every flex edge rests at its length there."""
+        world = self.world if world is None else world
+        world.load(body, positions)
         if self.config.edge_rest == "start":
-            self.world.set_edge_rest_lengths(positions)
+            world.set_edge_rest_lengths(positions)
 
     def close(self) -> None:
-        self.world.close()
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+        for world in self.worlds:
+            world.close()

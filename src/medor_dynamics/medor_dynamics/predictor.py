@@ -110,6 +110,11 @@ class RolloutPredictor:
         with torch.no_grad():
             return predict(model, request, self.config)
 
+    def close(self) -> None:
+        """Free what the model holds (the ``mujoco`` model's worlds and worker threads)."""
+        if hasattr(self.model, "close"):
+            self.model.close()
+
     def check(self, request: RolloutRequest) -> None:
         """Raises InvalidDataError naming why ``request`` is beyond this predictor (cheap: no rollout)."""
         if request.mesh.num_faces == 0:
