@@ -62,6 +62,15 @@ def test_a_smaller_vertical_range_lifts_less_and_keeps_the_distance():
     assert (rises[(0.0, 0.1)] >= 0).all()
 
 
+def test_a_longer_distance_range_pulls_further():
+    sheet = flat_sheet(9, 0.16)
+    config = SamplerConfig(num_candidates=300, include_noop=False, pick_strategy="bbox", distance_range=(0.05, 0.3))
+    candidates = sample_actions(sheet, CAMERA, np.random.default_rng(0), config)
+    distance = np.linalg.norm(candidates.places - candidates.picks, axis=1)
+    assert distance.min() >= 0.05 - 1e-9 and distance.max() <= 0.3 + 1e-9
+    assert (distance > 0.2).mean() > 0.2  # U[0.05, 0.3]: a third beyond the paper's 0.2 (fewer where clipped)
+
+
 def test_corner_picks_gather_at_the_corners_of_the_silhouette_and_stay_visible_vertices():
     sheet = flat_sheet(17, 0.16)
     visibility = np.ones(sheet.num_vertices, bool)

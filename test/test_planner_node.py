@@ -234,3 +234,12 @@ def test_parameters_that_cannot_change_at_run_time_are_refused_and_the_others_ap
         stop_process(process)
     assert not any(ok for ok, _ in refused.values()), refused
     assert "read-only" in refused["task"][1].lower() or "read only" in refused["task"][1].lower(), refused
+
+
+def test_max_place_distance_sets_the_samplers_longest_pull():
+    from medor_planner.planner_node import PARAMETERS, PlannerNode
+
+    values = {spec.name: spec.default for spec in PARAMETERS}
+    assert PlannerNode.loop_config(values).planner.sampler.distance_range == (0.05, 0.2)  # the paper's
+    values["max_place_distance"] = 0.3
+    assert PlannerNode.loop_config(values).planner.sampler.distance_range == (0.05, 0.3)

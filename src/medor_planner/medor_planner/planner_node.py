@@ -81,6 +81,8 @@ PARAMETERS = [
     ParameterSpec("pick_strategy", SamplerConfig.pick_strategy, "picks: corners (Harris corners of the mesh's "
                   "silhouette 90% of the time, as the data collection) or bbox (reference code: uniform in the "
                   "projected bounding box)", choices=PICK_STRATEGIES),
+    ParameterSpec("max_place_distance", SamplerConfig.distance_range[1], "places lie U[0.05 m, this] from their "
+                  "picks (paper and reference code: 0.2 m)", low=0.06, high=0.6),
     ParameterSpec("rollouts_service", PREDICT_ROLLOUTS_SERVICE,
                   "the dynamics service: /medor/predict_rollouts, or /sim/predict_rollouts (the simulator: a ceiling)"),
     ParameterSpec("method", "medor", "method name carried by goals and decisions (medor, oracle, vcd, ...)"),
@@ -152,10 +154,10 @@ class PlannerNode(Node):
 
     @staticmethod
     def loop_config(values: dict) -> LoopConfig:
-        planner = PlannerConfig(task=values["task"], sampler=SamplerConfig(num_candidates=values["num_candidates"],
-                                                                           include_noop=values["include_noop"],
-                                                                           pick_strategy=values["pick_strategy"]),
-                                flattening_reward=values["flattening_reward"],
+        sampler = SamplerConfig(num_candidates=values["num_candidates"], include_noop=values["include_noop"],
+                                pick_strategy=values["pick_strategy"],
+                                distance_range=(SamplerConfig.distance_range[0], values["max_place_distance"]))
+        planner = PlannerConfig(task=values["task"], sampler=sampler, flattening_reward=values["flattening_reward"],
                                 coverage_radius=values["coverage_radius"])
         limits = MeshLimits(max_vertices=values["max_vertices"], max_abs_coordinate=values["max_abs_coordinate"])
         return LoopConfig(planner=planner, limits=limits, rollouts_timeout_s=values["rollouts_timeout_s"],
