@@ -10,7 +10,7 @@ planner_node:
     seed: 0
     include_noop: true           # the paper adds a no-op; the Random baseline does not
     pick_strategy: corners       # corners (Harris corners of the silhouette, as the data) | bbox (reference code)
-    max_place_distance: 0.2      # m: places U[0.05, this] from their picks (paper: 0.2)
+    max_place_distance: 0.2      # m: places U[0.05, this] from their picks (paper; 0.3: docs/planning.md)
     rollouts_service: /medor/predict_rollouts   # /sim/predict_rollouts: the simulator itself (a ceiling)
     method: medor                # carried by goals and /medor/decision
     in_process: false            # true: run the rollout engine here instead of calling dynamics_node

@@ -13,10 +13,12 @@ spread; README "Dynamics and planner"):
   rendered depth (meshes without faces fall back to ``"bbox"``);
 
 then mapped to the nearest VISIBLE vertex. Place: a direction with x, y ~ U(-0.5, 0.5) and vertical
-z ~ U(0, 0.5), normalised, times a distance ~ U[0.05, 0.2] m. Places are clipped into the workspace,
-which the executor would otherwise reject (redrawing them instead, up to 20 times, did not help: best
-of 30 simulated candidates on 5 Trousers states NI +0.26 against +0.29 clipped). A no-op (place =
-pick) is appended when ``include_noop``.
+z ~ U(0, 0.5), normalised, times a distance ~ ``distance_range`` (U[0.05, 0.2] m, the paper's;
+U[0.05, 0.3] raised the Oracle's flattening NI after 3 in 8 of 10 runs on the states it was chosen
+on, but not on 5 fresh Shirt states: docs/planning.md "Longer pulls"). Places are clipped into the
+workspace, which the executor would otherwise reject (redrawing them instead, up to 20 times, did
+not help: best of 30 simulated candidates on 5 Trousers states NI +0.26 against +0.29 clipped). A
+no-op (place = pick) is appended when ``include_noop``.
 """
 
 from __future__ import annotations
@@ -42,7 +44,7 @@ class SamplerConfig:
     corner_probability: float = 0.9  # "corners": share of picks at Harris corners (data collection)
     bbox_margin_px: float = 30.0
     margin_reference_width: int = 720
-    distance_range: tuple[float, float] = (0.05, 0.2)  # m
+    distance_range: tuple[float, float] = (0.05, 0.2)  # m (paper; see the module docstring)
     # the place direction's vertical component before normalising (the horizontal ones: U(-0.5, 0.5));
     # reference code: U(0, 0.5), the only source of lift
     vertical_range: tuple[float, float] = (0.0, 0.5)
