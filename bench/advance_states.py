@@ -103,7 +103,7 @@ def main() -> None:
         garment = session.garment
         coverage = projected_area(positions, garment.faces)
         ni = normalized_improvement_flattening(coverage, state.coverage_0, state.coverage_max)
-        tqdm.write(f"state {index}: {result.outcome.name.lower()}, NI from the saved start {ni:+.3f} "
+        tqdm.write(f"state {index}: candidate {chosen} {result.outcome.name.lower()}, NI from the saved start {ni:+.3f} "
                    f"(C/C_max {coverage / state.coverage_max:.3f})")
         advanced.append(TestState(state.category, state.garment_seed, state.resolution, positions, float(coverage),
                                   state.coverage_max, state.goals, state.bending_stiffness))
