@@ -35,7 +35,7 @@ from __future__ import annotations
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -181,8 +181,7 @@ class MujocoDynamics:
         else:
             for job in [self.pool.submit(simulate, world) for world in self.worlds]:
                 job.result()
-        self.last_counts = CandidateCounts(**{name: status.count(name)
-                                              for name in ("simulated", "noop", "missed", "diverged")})
+        self.last_counts = CandidateCounts(**{f.name: status.count(f.name) for f in fields(CandidateCounts)})
         return RolloutResult(final_positions=final, compute_time_s=time.perf_counter() - begin)
 
     def load(self, body: ClothBody, positions: np.ndarray, world: MujocoClothWorld | None = None) -> None:
