@@ -30,32 +30,24 @@ from tqdm import tqdm
 from medor_core.metrics import normalized_improvement_flattening, projected_area
 from medor_core.types import EpisodeRequest, PickPlaceAction, RolloutRequest
 from medor_planner.planner import PlannerConfig, score
-from medor_planner.sampler import SamplerConfig, sample_actions
+from medor_planner.sampler import Candidates, SamplerConfig, sample_actions
 from medor_sim_bridge.episodes import TestState, load_test_states, save_test_states
 from medor_sim_bridge.sim_session import SimConfig, SimSession
-from medor_sim_bridge.simulated_rollouts import SimulatedRollouts, executor_mirror
+from medor_sim_bridge.simulated_rollouts import SimulatedRollouts
+from probe_actions import simulated_ni
 
 POLICIES = ("mujoco", "best", "random")
 
 
-def choose(policy: str, session: SimSession, request: RolloutRequest, coverage_max: float, predictor=None,
-           rollouts: SimulatedRollouts | None = None) -> int:
-    """Index of the candidate of ``request`` that ``policy`` executes."""
+def choose(policy: str, session: SimSession, candidates: Candidates, request: RolloutRequest, coverage_max: float,
+           predictor=None, rollouts: SimulatedRollouts | None = None) -> int:
+    """Index of the candidate of ``request`` (``candidates`` on the planning mesh) that ``policy`` executes."""
     if policy == "random":
         return 0
     if policy == "mujoco":
         finals = predictor(request).final_positions
         return int(np.argmax(score(finals, "flattening", request.mesh, PlannerConfig(flattening_reward="area"))))
-    full = session.observe().full
-    dense = RolloutRequest(mesh=full, picks=request.picks, places=request.places,
-                           pick_vertices=np.zeros(request.num_actions, np.int64))
-    with session.lock:
-        positions = session.world.positions()
-        refused, keep = executor_mirror(session, dense)
-    finals = rollouts(session.garment, positions, np.arange(full.num_vertices), dense, refused=refused,
-                      keep=keep).final_positions
-    c0 = projected_area(full.positions, full.faces)
-    ni = [normalized_improvement_flattening(projected_area(f, full.faces), c0, coverage_max) for f in finals]
+    ni, _ = simulated_ni(session, rollouts, session.observe().full, candidates, coverage_max)
     return int(np.argmax(ni))
 
 
@@ -95,7 +87,7 @@ def main() -> None:
                                     sampler)
         request = RolloutRequest(mesh=observation.cloth, picks=candidates.picks, places=candidates.places,
                                  pick_vertices=candidates.pick_vertices)
-        chosen = choose(args.policy, session, request, state.coverage_max, predictor, rollouts)
+        chosen = choose(args.policy, session, candidates, request, state.coverage_max, predictor, rollouts)
         result = session.execute(PickPlaceAction(pick=candidates.picks[chosen].astype(np.float32),
                                                  place=candidates.places[chosen].astype(np.float32)))
         with session.lock:

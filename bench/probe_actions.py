@@ -49,7 +49,7 @@ from tqdm import tqdm
 from medor_core.camera import PinholeCamera
 from medor_core.metrics import normalized_improvement_flattening, projected_area
 from medor_core.overrides import field_overrides
-from medor_core.types import ClothMesh, EpisodeRequest, RolloutRequest
+from medor_core.types import ClothMesh, EpisodeRequest, RolloutRequest, RolloutResult
 from medor_planner.planner import FLATTENING_REWARDS, PlannerConfig, score
 from medor_planner.sampler import PICK_STRATEGIES, Candidates, SamplerConfig, sample_actions
 from medor_sim_bridge.episodes import TestStateSpec, generate_test_state, load_test_states, save_test_states
@@ -95,6 +95,23 @@ class StateProbe:
     candidates: Candidates
 
 
+def simulated_ni(session: SimSession, rollouts: SimulatedRollouts, full: ClothMesh, candidates: Candidates,
+                 coverage_max: float) -> tuple[np.ndarray, RolloutResult]:
+    """Every candidate executed in the simulator on the dense mesh ``full`` (the session's current
+    state), the executor's refusals and undos mirrored: (K,) NI by the evaluation's coverage, and
+    the rollouts' result ((K, V, 3) dense final positions)."""
+    request = RolloutRequest(mesh=full, picks=candidates.picks, places=candidates.places,
+                             pick_vertices=np.zeros(len(candidates.picks), np.int64))
+    with session.lock:
+        refused, keep = executor_mirror(session, request)
+    result = rollouts(session.garment, full.positions, np.arange(full.num_vertices), request, refused=refused,
+                      keep=keep)
+    coverage_0 = projected_area(full.positions, full.faces)
+    ni = np.array([normalized_improvement_flattening(projected_area(final, full.faces), coverage_0, coverage_max)
+                   for final in result.final_positions])
+    return ni, result
+
+
 def probe_state(session: SimSession, rollouts: SimulatedRollouts, index: int, coverage_max: float,
                 sampler: SamplerConfig, rng: np.random.Generator,
                 predictor=None, disc_radii: tuple[float, ...] = (),
@@ -116,16 +133,7 @@ def probe_state(session: SimSession, rollouts: SimulatedRollouts, index: int, co
         offsets = jitter * np.stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)], axis=-1)  # (2, K, 3)
         candidates = dataclasses.replace(candidates, picks=candidates.picks + offsets[0],
                                          places=candidates.places + offsets[1])
-    full = observation.full
-    request = RolloutRequest(mesh=full, picks=candidates.picks, places=candidates.places,
-                             pick_vertices=np.zeros(len(candidates.picks), np.int64))
-    with session.lock:
-        refused, keep = executor_mirror(session, request)
-    result = rollouts(session.garment, full.positions, np.arange(full.num_vertices), request, refused=refused,
-                      keep=keep)
-    coverage_0 = projected_area(full.positions, full.faces)
-    ni = np.array([normalized_improvement_flattening(projected_area(final, full.faces), coverage_0, coverage_max)
-                   for final in result.final_positions])
+    ni, result = simulated_ni(session, rollouts, observation.full, candidates, coverage_max)
     planning = observation.cloth
     planning_finals = result.final_positions[:, session.planning.registration]
     configs = {name: PlannerConfig(flattening_reward=name) for name in FLATTENING_REWARDS}
