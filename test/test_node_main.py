@@ -7,8 +7,11 @@ import subprocess
 import sys
 import textwrap
 import threading
+import time
 
-from medor_core.worker import Worker
+import pytest
+
+from medor_core.worker import Worker, await_job
 
 # A node built like the real ones (a worker created before its service, timer and publisher, stopped
 # by destroy_node), started once and signalled after 0.5 s, then started and signalled RUNS times in
@@ -87,6 +90,49 @@ def test_a_worker_starts_its_thread_with_the_first_job_and_stop_joins_it():
     assert worker.stop(timeout=10.0)
     assert not any(thread.name == "used" for thread in threading.enumerate())
     assert worker.submit(order.append, 5).cancelled()  # a stopped worker takes no more jobs
+
+
+class CountingExecutor:
+    """Stands in for the rclpy executor whose ``wake()`` the hand-over calls (nothing else is used)."""
+
+    def __init__(self):
+        self.wakes = 0
+
+    def wake(self) -> None:
+        self.wakes += 1
+
+
+def test_an_awaited_job_wakes_the_executor_until_the_coroutine_saw_its_end():
+    # rclpy drops a wake-up that comes while the awaiting task runs (it has just seen the job pending
+    # and is about to yield): once, in CI, dynamics_node never answered a request. The stand-in
+    # executor below never resumes the coroutine on the first wake-ups: the hand-over must repeat them.
+    executor, worker = CountingExecutor(), Worker("awaited")
+    release = threading.Event()
+    steps = await_job(executor, worker, lambda: release.wait(10.0) and 42).__await__()
+    next(steps)  # the coroutine sees the job pending and yields
+    release.set()
+    deadline = time.monotonic() + 10.0
+    while executor.wakes < 4 and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert executor.wakes >= 4  # the end's wake-up and repeats, 1, 2, 4 ... ms apart
+    with pytest.raises(StopIteration) as resumed:
+        next(steps)
+    assert resumed.value.value == 42
+    assert worker.submit(lambda: "next").result(timeout=10.0) == "next"  # the worker went on
+    wakes = executor.wakes
+    time.sleep(0.2)
+    assert executor.wakes == wakes  # no wake-up once the coroutine saw the end
+
+    failing = await_job(executor, worker, lambda: 1 / 0).__await__()
+    deadline = time.monotonic() + 10.0
+    with pytest.raises(ZeroDivisionError):  # what the job raised, raised in the coroutine
+        while time.monotonic() < deadline:
+            next(failing)
+            time.sleep(0.001)
+    assert worker.stop(timeout=10.0)
+    with pytest.raises(StopIteration) as cancelled:  # a stopped worker: None at once, no wait
+        next(await_job(executor, worker, lambda: 42).__await__())
+    assert cancelled.value.value is None
 
 
 def test_sigterm_and_sigint_at_any_moment_end_a_node_quietly_and_leave_no_thread():

@@ -17,9 +17,8 @@ from __future__ import annotations
 import concurrent.futures
 import queue
 import threading
+import time
 from typing import Callable
-
-import rclpy.task
 
 _STOP = object()
 
@@ -82,19 +81,78 @@ class Worker:
         return not thread.is_alive()
 
 
-def await_job(executor, worker: Worker, function: Callable, *args) -> rclpy.task.Future:
-    """Run ``function(*args)`` on ``worker``; returns an rclpy Future to ``await`` in a coroutine
-    callback of ``executor`` (it raises what the job raised, or returns None if it was cancelled)."""
-    result = rclpy.task.Future(executor=executor)
-    result.add_done_callback(lambda _: None)  # a done callback makes set_result wake the executor
+class JobAwaitable:
+    """What :func:`await_job` returns: ``await`` it in a coroutine callback for the job's value (None
+    if the job was cancelled; what the job raised is raised).
 
-    def hand_over(job: concurrent.futures.Future) -> None:
-        if job.cancelled():
-            result.cancel()
-        elif job.exception() is not None:
-            result.set_exception(job.exception())
+    rclpy resumes a waiting coroutine only when its executor wakes and finds the coroutine's task
+    idle. A job that ends while that task is running (it has just seen the job pending and is about
+    to yield) is missed by a single wake-up, and with nothing else to wake the executor the callback
+    never resumes: a service that never answers, and with a mutually exclusive callback group none
+    that comes after it (like ros2/rclpy#1462). ``bench/bench_await_job.py`` (instant jobs, GIL
+    switch interval 1 us): one wake-up lost the 148th and the 437th request of two runs; this
+    hand-over answered 5 000 of 5 000. So the worker keeps waking the executor, ever less often,
+    until the coroutine has seen the end."""
+
+    def __init__(self, executor):
+        self._executor = executor
+        self._done = threading.Event()
+        self._seen = threading.Event()
+        self._value = None
+        self._error: BaseException | None = None
+        self.wakes = 0  # executor wake-ups sent (1 unless the first one was missed)
+
+    def __await__(self):
+        while not self._done.is_set():
+            yield
+        self._seen.set()
+        if self._error is not None:
+            raise self._error
+        return self._value
+
+    def finish(self, value=None, error: BaseException | None = None) -> None:
+        self._value, self._error = value, error
+        self._done.set()
+        self.wake()
+
+    def wake(self) -> None:
+        self.wakes += 1
+        try:
+            self._executor.wake()
+        except Exception:  # noqa: BLE001 - an executor shut down meanwhile has no one left to wake
+            pass
+
+    def wake_until_seen(self, stopping: threading.Event, first_wait_s: float = 0.001,
+                        longest_wait_s: float = 0.1, give_up_s: float = 30.0) -> bool:
+        """Wake the executor again after 1, 2, 4 ... 100 ms until the coroutine saw the result, the
+        worker stops or ``give_up_s`` passed (the callback was dropped); returns whether it was seen."""
+        deadline = time.monotonic() + give_up_s
+        wait = first_wait_s
+        while not self._seen.wait(wait):
+            if stopping.is_set() or time.monotonic() > deadline:
+                return False
+            self.wake()
+            wait = min(2.0 * wait, longest_wait_s)
+        return True
+
+
+def await_job(executor, worker: Worker, function: Callable, *args) -> JobAwaitable:
+    """Run ``function(*args)`` on ``worker``; returns an awaitable for a coroutine callback of
+    ``executor`` (it raises what the job raised, or returns None if the job was cancelled)."""
+    awaitable = JobAwaitable(executor)
+
+    def job() -> None:  # always on the worker's thread, which may wait for the coroutine there
+        try:
+            value = function(*args)
+        except BaseException as error:  # noqa: BLE001 - handed to whoever awaits the job
+            awaitable.finish(error=error)
         else:
-            result.set_result(job.result())
+            awaitable.finish(value)
+        awaitable.wake_until_seen(worker.stopping)
 
-    worker.submit(function, *args).add_done_callback(hand_over)
-    return result
+    def on_cancelled(future: concurrent.futures.Future) -> None:  # maybe on the caller's thread
+        if future.cancelled():
+            awaitable.finish(None)
+
+    worker.submit(job).add_done_callback(on_cancelled)
+    return awaitable
