@@ -49,6 +49,24 @@ def spin_until(executor, condition, timeout: float) -> bool:
     return bool(condition())
 
 
+def call_until_answered(executor, client, make_request, timeout: float = 60.0, attempt_s: float = 10.0):
+    """Wait for the service of ``client``, then send ``make_request()`` until one is answered; returns
+    the answer (None if none came within ``timeout``). The request must be harmless to repeat.
+
+    ``wait_for_service`` says only that the client has matched the server. Fast DDS drops a response
+    when the server has not matched the client's response reader within 100 ms of sending it
+    ("client will not receive response", ros2/rmw_fastrtps#390), which a loaded 2-core machine can
+    take just after start-up. A test's first call through this makes its later calls safe."""
+    deadline = time.monotonic() + timeout
+    if not client.wait_for_service(timeout_sec=timeout):
+        return None
+    while time.monotonic() < deadline:
+        future = client.call_async(make_request())
+        if spin_until(executor, future.done, min(attempt_s, max(0.0, deadline - time.monotonic()))):
+            return future.result()
+    return None
+
+
 def stop_process(process: subprocess.Popen, grace_s: float = 15.0) -> str:
     """Stop a node process with SIGINT (SIGKILL after ``grace_s``); returns what it printed, if piped."""
     if process.poll() is None:

@@ -12,7 +12,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import REPO_ROOT, spin_until, stop_process
+from conftest import REPO_ROOT, call_until_answered, spin_until, stop_process
 
 GRID = 7
 SIDE = 0.21
@@ -52,12 +52,11 @@ def test_mesh_and_rollout_service_cross_process_boundary(peer_process, ros_conte
         assert mesh.source == "sim_ground_truth" and mesh.visibility.all()
 
         client = node.create_client(PredictRollouts, "/medor/predict_rollouts")
-        assert client.wait_for_service(timeout_sec=30.0)
         k = 4
         request = RolloutRequest(mesh=mesh, picks=mesh.positions[:k], places=mesh.positions[:k] + 0.05)
-        future = client.call_async(codecs.rollout_request_to_msg(request))
-        assert spin_until(executor, future.done, timeout=30.0)
-        result = codecs.rollout_result_from_response(future.result())
+        answer = call_until_answered(executor, client, lambda: codecs.rollout_request_to_msg(request))
+        assert answer is not None
+        result = codecs.rollout_result_from_response(answer)
         assert result.final_positions.shape == (k, GRID * GRID, 3)
         np.testing.assert_array_equal(result.final_positions[2], mesh.positions)  # no-motion baseline
 

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import stop_process
+from conftest import call_until_answered, stop_process
 
 
 def node_command() -> list[str]:
@@ -49,7 +49,7 @@ def rollouts_client(ros_context, name: str):
     executor.add_node(node)
     try:
         client = node.create_client(PredictRollouts, "/medor/predict_rollouts")
-        assert client.wait_for_service(timeout_sec=60.0)
+        assert call_until_answered(executor, client, PredictRollouts.Request) is not None  # a refusal
         yield executor, client
     finally:
         executor.shutdown()

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import spin_until, stop_process
+from conftest import call_until_answered, spin_until, stop_process
 
 RNG_SEED = 20261216
 FLOATS = np.array([0.0, -0.0, 1e-30, 0.1, -0.3, 5.0, 20.0, 1e30, 3.4e38, -3.4e38, np.nan, np.inf, -np.inf])
@@ -45,8 +45,8 @@ def make_node(context, name: str):
     return node, executor
 
 
-def wait(executor, future, timeout: float = 60.0):
-    assert spin_until(executor, future.done, timeout), "no answer"
+def wait(executor, future, what: str = "", timeout: float = 60.0):
+    assert spin_until(executor, future.done, timeout), f"no answer {what}".strip()
     return future.result()
 
 
@@ -60,9 +60,10 @@ def test_dynamics_node_survives_malformed_requests_and_answers_the_next_valid_on
     rng = np.random.default_rng(RNG_SEED)
     process = start("dynamics_node", {"pull_steps": 2, "settle_steps": 1})
     node, executor = make_node(ros_context, "fuzz_dynamics")
+    output, i = "", -1
     try:
         client = node.create_client(PredictRollouts, "/medor/predict_rollouts")
-        assert client.wait_for_service(timeout_sec=60.0)
+        assert call_until_answered(executor, client, PredictRollouts.Request) is not None, "the service never answered"
         sheet = flat_sheet(4, 0.1)
         refused = 0
         for i in range(120):
@@ -82,7 +83,7 @@ def test_dynamics_node_survives_malformed_requests_and_answers_the_next_valid_on
             else:
                 msg.mesh.faces = rng.integers(0, 2**32 - 1, int(rng.integers(0, 10)), dtype=np.uint32)
                 msg.pick_vertices = rng.integers(-5, 40, 2, dtype=np.int32)
-            response = wait(executor, client.call_async(msg))
+            response = wait(executor, client.call_async(msg), f"request {i}")
             refused += not response.success
             assert response.success or response.error
         valid = RolloutRequest(mesh=sheet, picks=sheet.positions[:3], places=sheet.positions[:3] + 0.02)
@@ -94,6 +95,7 @@ def test_dynamics_node_survives_malformed_requests_and_answers_the_next_valid_on
         executor.shutdown()
         node.destroy_node()
         output = stop_process(process)
+        print(f"dynamics_node's output (the last request sent: {i}):\n{output}")  # shown if the test fails
     assert refused >= 100, refused
     assert "refused a PredictRollouts request" in output
 
@@ -116,7 +118,8 @@ def test_sim_node_survives_malformed_goals_resets_and_a_burst_and_answers_the_ne
     client = ActionClient(node, PickPlace, topics.PICK_PLACE_ACTION, goal_service_qos_profile=qos.GOAL_SERVICE_QOS)
     reset = node.create_client(ResetEpisode, topics.RESET_SERVICE)
     try:
-        assert client.wait_for_server(timeout_sec=60.0) and reset.wait_for_service(timeout_sec=30.0)
+        assert client.wait_for_server(timeout_sec=60.0)
+        assert call_until_answered(executor, reset, lambda: ResetEpisode.Request(category="Sock")) is not None
         outcomes = []
         for i in range(40):
             goal = codecs.pick_place_goal_to_msg(PickPlaceAction(pick=np.zeros(3), place=np.zeros(3)))

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import spin_until, stop_process
+from conftest import call_until_answered, spin_until, stop_process
 
 
 def start_planner(overrides: dict) -> subprocess.Popen:
@@ -216,7 +216,7 @@ def test_parameters_that_cannot_change_at_run_time_are_refused_and_the_others_ap
     process = start_planner({"dry_run": True})
     try:
         client = feeder.node.create_client(SetParameters, "/planner_node/set_parameters")
-        assert client.wait_for_service(timeout_sec=60.0), stop_process(process)
+        assert call_until_answered(feeder.executor, client, SetParameters.Request) is not None, stop_process(process)
 
         def set_parameter(name, value) -> tuple[bool, str]:
             request = SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()])

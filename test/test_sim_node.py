@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import spin_until, stop_process
+from conftest import call_until_answered, spin_until, stop_process
 
 PARAMS = ["category:=Skirt", "seed:=3", "resolution:=0.03", "initial_state_mode:=flat", "move_steps:=20",
           "settle_steps:=5", "image_width:=64", "image_height:=64"]
@@ -110,7 +110,10 @@ def test_sim_node_serves_the_pick_place_action_with_feedback_and_a_result_naming
     pose: CameraPose = codecs.camera_pose_from_msg(harness.poses[-1])
     assert pose.child_frame_id == harness.infos[-1].header.frame_id and pose.world_from_camera[2, 3] == 0.65
 
-    assert harness.reset_client.wait_for_service(timeout_sec=30.0)
+    from medor_msgs.srv import ResetEpisode
+
+    assert call_until_answered(harness.executor, harness.reset_client,
+                               lambda: ResetEpisode.Request(category="Sock")) is not None  # a refusal
     reset = codecs.episode_result_from_response(harness.wait(harness.reset_client.call_async(
         codecs.episode_request_to_msg(EpisodeRequest(category="Skirt", seed=4, initial_state_mode="flat")))))
     assert reset.success and reset.initial_mesh.category == "Skirt"
