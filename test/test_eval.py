@@ -133,3 +133,26 @@ def test_the_speed_report_averages_episodes_and_decision_stages():
     assert "| Shirt | MEDOR | 2 | 40.0 | 1.00 | 0.50 | 4.00 | 1.00 | 2.00 |" in report
     assert "- Shirt: 1 min of episodes" in report and "- Trousers: 10 min of episodes" in report
     assert "estimate for 5 categories with the same methods and states: 0.5 h" in report  # 5 x (80 + 600) / 2 s = 0.47 h
+
+
+def test_a_category_runs_its_own_model_and_candidates_and_a_bad_entry_is_refused(tmp_path, monkeypatch, capsys):
+    from medor_bringup import eval as medor_eval
+
+    started = []
+    monkeypatch.setattr(medor_eval, "start_node", lambda name, params, log_dir: started.append((name, params)))
+    settings = medor_eval.EvalSettings(category_models={"Shirt": "mujoco"}, category_candidates={"Shirt": 40})
+    for category in ("Shirt", "Trousers"):
+        graph = medor_eval.Graph(tmp_path, category, "flattening", "oracle", settings, tmp_path)
+        graph.start_planner(seed=0)
+    models = [params["model"] for name, params in started if name == "dynamics_node"]
+    candidates = [params["num_candidates"] for name, params in started if name == "planner_node"]
+    assert models == ["mujoco", "xpbd"] and candidates == [40, 500]
+
+    for argv, says in [(["--category-model", "Sock=mujoco"], "CATEGORY one of"),
+                       (["--category-model", "Shirt=physx"], "is not one of"),
+                       (["--category-candidates", "Shirt=0"], "is not a valid value"),
+                       (["--categories", "Shirt", "--category-model", "Shirt=mujoco"], "at most 128 candidates")]:
+        with pytest.raises(SystemExit) as exited:  # refused before any state is made or node started
+            medor_eval.main(["--out", str(tmp_path / "refused"), *argv])
+        assert exited.value.code == 2 and says in capsys.readouterr().err, argv
+    assert not (tmp_path / "refused").exists()

@@ -27,6 +27,9 @@ each on its own ROS domain. Methods that need a perception model the category la
 as missing. Outputs: ``results.jsonl``, ``table.md`` (the paper's layout, its numbers beside ours),
 ``ni_<category>.png``, ``episodes/<method>-<category>-<task>-<state>.png`` (depth strips).
 ``--smoke``: one Shirt flattening state, one action, Random and Oracle, XPBD and small settings.
+``--model`` and ``--candidates`` hold for every category unless ``--category-model CATEGORY=MODEL``
+and ``--category-candidates CATEGORY=N`` give one its own (each (category, task, method) has a
+graph of its own, so a category's dynamics_node runs its model).
 """
 
 from __future__ import annotations
@@ -74,6 +77,8 @@ class EvalSettings:
     ceiling_candidates: int = 20
     model: str = "xpbd"
     checkpoint: str = ""
+    category_models: dict = field(default_factory=dict)  # category -> dynamics model, overriding ``model``
+    category_candidates: dict = field(default_factory=dict)  # category -> candidates, overriding ``candidates``
     resolution: float = 0.018
     move_steps: int = 50
     settle_steps: int = 30
@@ -84,6 +89,46 @@ class EvalSettings:
     perception_params: dict = field(default_factory=dict)
     dynamics_params: dict = field(default_factory=dict)
     planner_params: dict = field(default_factory=dict)
+
+    def model_for(self, category: str) -> str:
+        return self.category_models.get(category, self.model)
+
+    def candidates_for(self, category: str) -> int:
+        return int(self.category_candidates.get(category, self.candidates))
+
+
+#: dynamics_node's models and the most candidates its ``mujoco`` model takes by default.
+MODELS = ("xpbd", "gnn", "mujoco")
+MUJOCO_MAX_CANDIDATES = 128
+
+
+def parse_category_values(items: list[str], parser, flag: str, convert, choices=None) -> dict:
+    """``CATEGORY=VALUE`` items of ``flag`` as {category: convert(VALUE)}; a bad one is a usage error."""
+    from medor_core.types import CATEGORIES
+
+    values = {}
+    for item in items:
+        category, separator, text = item.partition("=")
+        if not separator or category not in CATEGORIES:
+            parser.error(f"{flag} {item!r}: expected CATEGORY=VALUE, CATEGORY one of {', '.join(CATEGORIES)}")
+        try:
+            value = convert(text)
+        except ValueError:
+            parser.error(f"{flag} {item!r}: {text!r} is not a valid value")
+        if choices is not None and value not in choices:
+            parser.error(f"{flag} {item!r}: {text!r} is not one of {', '.join(choices)}")
+        values[category] = value
+    return values
+
+
+def check_mujoco_candidates(settings: EvalSettings, categories, parser) -> None:
+    """The ``mujoco`` model refuses requests above its ``mujoco_max_candidates``: say so before any run."""
+    limit = int(settings.dynamics_params.get("mujoco_max_candidates", MUJOCO_MAX_CANDIDATES))
+    for category in categories:
+        if settings.model_for(category) == "mujoco" and settings.candidates_for(category) > limit:
+            parser.error(f"{category}: the mujoco model takes at most {limit} candidates (mujoco_max_candidates), "
+                         f"got {settings.candidates_for(category)}: use --category-candidates {category}=40 "
+                         "or --candidates 40")
 
 
 def test_state_file(out: Path, category: str, task: str) -> Path:
@@ -208,7 +253,7 @@ class Graph:
                "settle_steps": settings.settle_steps}
         self.nodes = [start_node("sim_node", sim, log_dir)]
         if method != "ceiling":
-            self.nodes.append(start_node("dynamics_node", {"model": settings.model,
+            self.nodes.append(start_node("dynamics_node", {"model": settings.model_for(category),
                                                            "checkpoint": settings.checkpoint or '""',
                                                            **settings.dynamics_params}, log_dir))
         if method in ("vcd", "medor_noft", "medor"):
@@ -231,7 +276,7 @@ class Graph:
 
         settings = self.settings
         params = {"mesh_topic": self.mesh_topic, "task": self.task, "seed": seed, "max_actions": settings.actions,
-                  "method": self.method, "num_candidates": settings.candidates, "goal_timeout_s": settings.timeout_s,
+                  "method": self.method, "num_candidates": settings.candidates_for(self.category), "goal_timeout_s": settings.timeout_s,
                   "rollouts_timeout_s": settings.timeout_s}
         params.update(settings.planner_params)
         if self.method == "random":
@@ -395,8 +440,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--early-stop", action="store_true", help=f"stop an episode at NI >= {EARLY_STOP_NI}")
     parser.add_argument("--candidates", type=int, default=500)
     parser.add_argument("--ceiling-candidates", type=int, default=20)
-    parser.add_argument("--model", default="xpbd", choices=("xpbd", "gnn", "mujoco"),
+    parser.add_argument("--model", default="xpbd", choices=MODELS,
                         help="dynamics_node's model; with mujoco use --candidates in the tens (one simulation each)")
+    parser.add_argument("--category-model", action="append", default=[], metavar="CATEGORY=MODEL",
+                        help="the model of one category, e.g. Shirt=mujoco (docs/planning.md: the measured choice)")
+    parser.add_argument("--category-candidates", action="append", default=[], metavar="CATEGORY=N",
+                        help="the candidates of one category, e.g. Shirt=40")
     parser.add_argument("--checkpoint", default="")
     parser.add_argument("--dynamics-param", action="append", default=[], metavar="NAME:=VALUE")
     parser.add_argument("--perception-param", action="append", default=[], metavar="NAME:=VALUE")
@@ -418,12 +467,17 @@ def main(argv: list[str] | None = None) -> int:
         args.candidates, args.resolution, args.move_steps, args.settle_steps = 50, 0.03, 20, 10
     settings = EvalSettings(actions=args.actions, candidates=args.candidates, ceiling_candidates=args.ceiling_candidates,
                             model=args.model, checkpoint=args.checkpoint, resolution=args.resolution,
+                            category_models=parse_category_values(args.category_model, parser, "--category-model",
+                                                                  str, MODELS),
+                            category_candidates=parse_category_values(args.category_candidates, parser,
+                                                                      "--category-candidates", positive_int),
                             early_stop=args.early_stop,
                             move_steps=args.move_steps, settle_steps=args.settle_steps,
                             bending_stiffness=args.bending_stiffness,
                             dynamics_params=parse_node_params(args.dynamics_param, parser, "--dynamics-param"),
                             perception_params=parse_node_params(args.perception_param, parser, "--perception-param"),
                             planner_params=parse_node_params(args.planner_param, parser, "--planner-param"))
+    check_mujoco_candidates(settings, args.categories, parser)
     from rclpy.executors import ExternalShutdownException  # SIGTERM's end of a spin (SIGINT: KeyboardInterrupt)
 
     if args.worker_spec is not None:
@@ -465,6 +519,13 @@ def main(argv: list[str] | None = None) -> int:
     print(table)
     print(f"medor-eval: {time.monotonic() - begin:.0f} s; results in {args.out}", flush=True)
     return 0
+
+
+def positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise ValueError(text)
+    return value
 
 
 def preferred_domain() -> int:
