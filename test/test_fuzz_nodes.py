@@ -60,7 +60,7 @@ def test_dynamics_node_survives_malformed_requests_and_answers_the_next_valid_on
     rng = np.random.default_rng(RNG_SEED)
     process = start("dynamics_node", {"pull_steps": 2, "settle_steps": 1})
     node, executor = make_node(ros_context, "fuzz_dynamics")
-    output, i = "", -1
+    i = -1  # the last request sent, for the failure's message
     try:
         client = node.create_client(PredictRollouts, "/medor/predict_rollouts")
         assert call_until_answered(executor, client, PredictRollouts.Request) is not None, "the service never answered"

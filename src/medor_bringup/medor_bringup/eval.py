@@ -97,11 +97,6 @@ class EvalSettings:
         return int(self.category_candidates.get(category, self.candidates))
 
 
-#: dynamics_node's models and the most candidates its ``mujoco`` model takes by default.
-MODELS = ("xpbd", "gnn", "mujoco")
-MUJOCO_MAX_CANDIDATES = 128
-
-
 def parse_category_values(items: list[str], parser, flag: str, convert, choices=None) -> dict:
     """``CATEGORY=VALUE`` items of ``flag`` as {category: convert(VALUE)}; a bad one is a usage error."""
     from medor_core.types import CATEGORIES
@@ -123,7 +118,9 @@ def parse_category_values(items: list[str], parser, flag: str, convert, choices=
 
 def check_mujoco_candidates(settings: EvalSettings, categories, parser) -> None:
     """The ``mujoco`` model refuses requests above its ``mujoco_max_candidates``: say so before any run."""
-    limit = int(settings.dynamics_params.get("mujoco_max_candidates", MUJOCO_MAX_CANDIDATES))
+    from medor_dynamics.physics_model import PhysicsModelConfig
+
+    limit = int(settings.dynamics_params.get("mujoco_max_candidates", PhysicsModelConfig.max_candidates))
     for category in categories:
         if settings.model_for(category) == "mujoco" and settings.candidates_for(category) > limit:
             parser.error(f"{category}: the mujoco model takes at most {limit} candidates (mujoco_max_candidates), "
@@ -276,8 +273,8 @@ class Graph:
 
         settings = self.settings
         params = {"mesh_topic": self.mesh_topic, "task": self.task, "seed": seed, "max_actions": settings.actions,
-                  "method": self.method, "num_candidates": settings.candidates_for(self.category), "goal_timeout_s": settings.timeout_s,
-                  "rollouts_timeout_s": settings.timeout_s}
+                  "method": self.method, "num_candidates": settings.candidates_for(self.category),
+                  "goal_timeout_s": settings.timeout_s, "rollouts_timeout_s": settings.timeout_s}
         params.update(settings.planner_params)
         if self.method == "random":
             params.update(num_candidates=1, include_noop=False)
@@ -427,6 +424,8 @@ def write_outputs(out: Path, actions: int, missing: dict, bending_stiffness: flo
 
 
 def main(argv: list[str] | None = None) -> int:
+    from medor_dynamics.predictor import MODELS  # dynamics_node's models
+
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("runs") / "eval")
     parser.add_argument("--categories", nargs="+", default=["Trousers", "Shirt"])

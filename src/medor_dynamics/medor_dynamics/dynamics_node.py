@@ -44,7 +44,7 @@ PARAMETERS = [
     ParameterSpec("checkpoint", "", "model.pt of medor-train-dynamics, for model gnn"),
     ParameterSpec("xpbd_params_file", XPBD_CALIBRATION, "model xpbd: per-category parameters of "
                   "medor-calibrate-xpbd (a path, or a file name of share/medor_dynamics/config); empty: the defaults"),
-    ParameterSpec("mujoco_max_candidates", 128, "model mujoco: larger requests are refused (one simulated "
+    ParameterSpec("mujoco_max_candidates", PhysicsModelConfig.max_candidates, "model mujoco: larger requests are refused (one simulated "
                   "pick-and-place, 0.3-1 s, per candidate)", low=1, high=4096),
     ParameterSpec("mujoco_workers", 1, "model mujoco: threads simulating candidates side by side, one core "
                   "each (the result does not depend on it)", low=1, high=256),
