@@ -43,6 +43,22 @@ def test_a_no_op_is_unchanged_a_pull_moves_the_corner_and_a_miss_changes_nothing
     assert model.last_counts.simulated == 1 and model.last_counts.noop == 1 and model.last_counts.missed == 1
 
 
+def test_a_vertex_in_no_face_stays_put_and_the_others_are_simulated_as_without_it(model):
+    """Perception's planning meshes have a few vertices in no face; MuJoCo's mesh loader drops them."""
+    sheet = flat_sheet(6, 0.1)
+    corner = sheet.positions[0].astype(np.float64)
+    picks, places = np.stack([corner, corner]), np.stack([corner + [-0.05, 0.0, 0.03], corner + [0.0, -0.04, 0.02]])
+    alone = np.array([[0.0, 0.0, 0.0]], np.float32)  # mesh vertex 0, in no face
+    mesh = ClothMesh(positions=np.vstack([alone, sheet.positions]), faces=sheet.faces + 1)
+    body = ClothBody.from_mesh(mesh)
+    np.testing.assert_array_equal(body.vertices, np.arange(1, 37))
+    final = model.predict_request(RolloutRequest(mesh=mesh, picks=picks, places=places)).final_positions
+    without = model.predict_request(RolloutRequest(mesh=sheet, picks=picks, places=places)).final_positions
+    assert model.last_counts.simulated == 2
+    np.testing.assert_array_equal(final[:, 0], np.repeat(alone, 2, 0))
+    np.testing.assert_array_equal(final[:, 1:], without)
+
+
 def test_a_start_with_compressed_edges_stays_at_rest_only_with_start_edge_rest():
     sheet = flat_sheet(6, 0.1)
     squeezed = sheet.positions * np.array([0.9, 0.9, 1.0], np.float32)  # every edge 10 % short of its rest length

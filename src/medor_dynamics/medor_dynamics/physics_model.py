@@ -63,11 +63,15 @@ class ClothBody:
     """A planning mesh as a cloth for ``MujocoClothWorld`` (a ``cloth_physics.ClothPattern``).
 
     rest_positions: (V, 3) float64, the rest (as-worn) pose; faces: (F, 3) int64; layer: (V,) int8,
-    +1 front, -1 back, 0 on a seam."""
+    +1 front, -1 back, 0 on a seam; vertices: (V,) int64, the mesh vertex of each body vertex. Only
+    the vertices of some face are in the body: MuJoCo's mesh loader drops the others (perception's
+    planning meshes have a few, where voxel clustering collapsed all their faces), and a grasp of a
+    dropped one would name a body that does not exist."""
 
     rest_positions: np.ndarray
     faces: np.ndarray
     layer: np.ndarray
+    vertices: np.ndarray
 
     @property
     def num_vertices(self) -> int:
@@ -79,9 +83,11 @@ class ClothBody:
         rest pose uses its positions (then every vertex of a cloth lying flat is a seam vertex, and
         every hinge gets a spring)."""
         rest = (mesh.rest_positions if mesh.rest_positions is not None else mesh.positions).astype(np.float64)
+        used, faces = np.unique(mesh.faces.astype(np.int64), return_inverse=True)
+        rest = rest[used]
         y = rest[:, 1]
         layer = np.where(np.abs(y) < seam_tolerance, 0, np.sign(y)).astype(np.int8)
-        return cls(rest_positions=rest, faces=mesh.faces.astype(np.int64), layer=layer)
+        return cls(rest_positions=rest, faces=faces.reshape(-1, 3), layer=layer, vertices=used)
 
 
 @dataclass(frozen=True)
@@ -148,8 +154,8 @@ class MujocoDynamics:
         self.check(request)
         mesh = request.mesh
         body = ClothBody.from_mesh(mesh, self.config.seam_tolerance)
-        start = mesh.positions.astype(np.float64)
-        final = np.repeat(mesh.positions[None], request.num_actions, axis=0)
+        start = mesh.positions.astype(np.float64)[body.vertices]
+        final = np.repeat(mesh.positions[None], request.num_actions, axis=0)  # a vertex in no face stays put
         picks, places = request.picks.astype(np.float64), request.places.astype(np.float64)
         status = [""] * request.num_actions  # "" = not run (stopped)
         next_candidate = iter(range(request.num_actions))
@@ -173,7 +179,7 @@ class MujocoDynamics:
                 except SimulationDivergedError:
                     status[i] = "diverged"
                 else:
-                    final[i] = world.positions()
+                    final[i, body.vertices] = world.positions()
                     status[i] = "simulated"
 
         if self.pool is None:
@@ -185,8 +191,8 @@ class MujocoDynamics:
         return RolloutResult(final_positions=final, compute_time_s=time.perf_counter() - begin)
 
     def load(self, body: ClothBody, positions: np.ndarray, world: MujocoClothWorld | None = None) -> None:
-        """A fresh ``world`` (default: the first) at ``positions`` (at rest); with ``edge_rest``
-        ``start`` every flex edge rests at its length there."""
+        """A fresh ``world`` (default: the first) at ``positions`` ((V, 3): of the body's vertices, at
+        rest); with ``edge_rest`` ``start`` every flex edge rests at its length there."""
         world = self.world if world is None else world
         world.load(body, positions)
         if self.config.edge_rest == "start":
