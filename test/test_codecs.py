@@ -170,6 +170,7 @@ def rollout_requests(draw) -> RolloutRequest:
         pick_vertices=draw(st.none() | hnp.arrays(np.int64, (k,), elements=st.integers(0, mesh.num_vertices - 1))),
         num_pull_steps=draw(st.integers(0, 50)),
         num_settle_steps=draw(st.integers(0, 50)),
+        model=draw(st.sampled_from(("", "xpbd", "gnn", "mujoco"))),
     )
 
 
@@ -184,6 +185,7 @@ def test_rollout_request_round_trip(request):
     else:
         np.testing.assert_array_equal(decoded.pick_vertices, request.pick_vertices)
     assert (decoded.num_pull_steps, decoded.num_settle_steps) == (request.num_pull_steps, request.num_settle_steps)
+    assert decoded.model == request.model
 
 
 @given(final=hnp.arrays(np.float32, hnp.array_shapes(min_dims=3, max_dims=3, min_side=1, max_side=8).map(

@@ -140,13 +140,23 @@ def test_a_category_runs_its_own_model_and_candidates_and_a_bad_entry_is_refused
 
     started = []
     monkeypatch.setattr(medor_eval, "start_node", lambda name, params, log_dir: started.append((name, params)))
-    settings = medor_eval.EvalSettings(category_models={"Shirt": "mujoco"}, category_candidates={"Shirt": 40})
+    settings = medor_eval.EvalSettings(category_models={"Shirt": "mujoco"}, category_candidates={"Shirt": 40},
+                                       shipped_models=False)
     for category in ("Shirt", "Trousers"):
         graph = medor_eval.Graph(tmp_path, category, "flattening", "oracle", settings, tmp_path)
         graph.start_planner(seed=0)
     models = [params["model"] for name, params in started if name == "dynamics_node"]
     candidates = [params["num_candidates"] for name, params in started if name == "planner_node"]
     assert models == ["mujoco", "xpbd"] and candidates == [40, 500]
+    # chosen by flags, so the planner's shipped per-category choice (planner.yaml) is dropped
+    assert all(params["flattening_models"] == '""' for name, params in started if name == "planner_node")
+
+    started.clear()
+    for method in ("oracle", "random", "ceiling"):
+        graph = medor_eval.Graph(tmp_path, "Shirt", "flattening", method, medor_eval.EvalSettings(), tmp_path)
+        graph.start_planner(seed=0)
+    tables = [params.get("flattening_models") for name, params in started if name == "planner_node"]
+    assert tables == [None, '""', '""']  # the shipped choice for MEDOR's rows, never for Random or the Ceiling
 
     for argv, says in [(["--category-model", "Sock=mujoco"], "CATEGORY one of"),
                        (["--category-model", "Shirt=physx"], "is not one of"),

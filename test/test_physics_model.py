@@ -89,6 +89,34 @@ def test_the_predictor_serves_it_and_refuses_more_than_max_candidates_or_stops_e
         make_model("mujoco", compile=True)
 
 
+def test_a_predictor_serving_two_models_answers_each_request_with_the_one_it_names():
+    from medor_dynamics.predictor import parse_model_names
+    from medor_dynamics.xpbd import XpbdModel
+
+    xpbd, mujoco = XpbdModel(), make_model("mujoco", physics=PhysicsModelConfig(max_candidates=2))
+    predictor = RolloutPredictor(xpbd, name="xpbd", others={"mujoco": mujoco})
+    assert predictor.served == ("xpbd", "mujoco")
+    sheet = flat_sheet(5, 0.08)
+    corner = sheet.positions[0]
+    request = RolloutRequest(mesh=sheet, picks=np.stack([corner] * 3), places=np.stack([corner + 0.02] * 3))
+    assert predictor.model_for(request) is xpbd and predictor(request).final_positions.shape == (3, 25, 3)
+    named = dict(mesh=sheet, picks=request.picks, places=request.places)
+    assert predictor.model_for(RolloutRequest(**named, model="xpbd")) is xpbd
+    with pytest.raises(InvalidDataError, match="max_candidates 2"):  # the mujoco model's own limit
+        predictor.check(RolloutRequest(**named, model="mujoco"))
+    two = RolloutRequest(mesh=sheet, picks=request.picks[:2], places=request.places[:2], model="mujoco")
+    assert predictor.model_for(two) is mujoco and predictor(two).final_positions.shape == (2, 25, 3)
+    with pytest.raises(InvalidDataError, match="'gnn' is not served here \\(serving xpbd, mujoco\\): add it to "
+                                               "dynamics_node's extra_models"):
+        predictor(RolloutRequest(**named, model="gnn"))
+    assert parse_model_names(" mujoco, gnn ") == ("mujoco", "gnn") and parse_model_names("") == ()
+    for text, says in [("physx", "'physx' is not one of"), ("mujoco,mujoco", "names a model twice")]:
+        with pytest.raises(ValueError, match="extra_models") as error:
+            parse_model_names(text)
+        assert says in str(error.value)
+    predictor.close()
+
+
 def test_workers_simulate_the_same_candidates_as_one_and_stop_early(model):
     sheet = flat_sheet(6, 0.1)
     corners = sheet.positions[[0, 5, 30, 35]].astype(np.float64)

@@ -169,3 +169,35 @@ def test_the_area_reward_matches_the_metric_and_counts_only_the_workspace():
     np.testing.assert_allclose(areas, exact, rtol=0.02)
     assert areas[5] == pytest.approx(areas[0] / 2, rel=0.05)  # folded in half: half the area
     assert areas[6] == pytest.approx(0.2 * (0.265 - 0.1), rel=0.03)  # beyond the workspace edge: not counted
+
+
+def test_model_choices_parse_per_category_and_a_bad_entry_names_the_field_and_entry():
+    from medor_planner.planner import ModelChoice, parse_model_choices
+
+    assert parse_model_choices("", "flattening_models") == {}
+    assert parse_model_choices(" Shirt=mujoco:40 , Dress = xpbd : 200 ", "flattening_models") == {
+        "Shirt": ModelChoice("mujoco", 40), "Dress": ModelChoice("xpbd", 200)}
+    for text, says in [("Sock=mujoco:40", "CATEGORY one of"), ("Shirt=physx:40", "model 'physx' is not one of"),
+                       ("Shirt=mujoco", "candidates '' is not a number"), ("Shirt=mujoco:0", "in [1, 4096]"),
+                       ("Shirt=mujoco:40,Shirt=xpbd:500", "Shirt is named twice")]:
+        with pytest.raises(ValueError, match="flattening_models") as error:
+            parse_model_choices(text, "flattening_models")
+        assert says in str(error.value), (text, str(error.value))
+
+
+def test_a_category_with_its_own_model_is_sampled_and_rolled_out_with_it_and_others_are_not():
+    from medor_planner.planner import ModelChoice
+
+    config = PlannerConfig(sampler=SamplerConfig(num_candidates=30),
+                           category_models={"Shirt": ModelChoice("mujoco", 7)})
+    sheet = flat_sheet(9, 0.16)
+    asked = []
+
+    def predict_and_record(request):
+        asked.append((request.model, request.num_actions))
+        return predict(XpbdModel(), request)
+
+    for category in ("Shirt", "Trousers"):
+        mesh = ClothMesh(positions=folded(sheet), faces=sheet.faces, category=category)
+        plan(mesh, CAMERA, predict_and_record, np.random.default_rng(0), config)
+    assert asked == [("mujoco", 7 + 1), ("", 30 + 1)]  # + the no-op

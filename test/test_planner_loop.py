@@ -189,6 +189,21 @@ def test_a_goal_that_hears_nothing_is_canceled_and_planned_again():
     assert of(loop.handle(L.Tick()), L.RequestRollouts)
 
 
+def test_a_mesh_of_a_category_with_its_own_model_asks_for_it_with_its_candidates():
+    from medor_planner.planner import ModelChoice
+
+    loop, _ = make_loop(planner=PlannerConfig(sampler=SamplerConfig(num_candidates=K),
+                                              category_models={"Shirt": ModelChoice("mujoco", 3)}))
+    loop.handle(L.CameraUpdate(CAMERA))
+    [request] = of(loop.handle(L.MeshUpdate(dataclasses.replace(sheet(10), category="Shirt"))), L.RequestRollouts)
+    assert request.request.model == "mujoco" and request.request.num_actions == 3 + 1
+    logs = [c.text for c in loop.handle(answer(request)) if isinstance(c, L.Log)]
+    assert any("4 candidates rolled out with mujoco" in text for text in logs), logs
+    other, _ = make_loop()
+    default = start(other).request
+    assert default.model == "" and default.num_actions == K + 1
+
+
 def test_a_rejected_goal_is_published_and_planned_again_after_the_delay():
     loop, clock = make_loop()
     [goal] = of(loop.handle(answer(start(loop))), L.SendGoal)

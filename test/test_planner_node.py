@@ -236,6 +236,36 @@ def test_parameters_that_cannot_change_at_run_time_are_refused_and_the_others_ap
     assert "read-only" in refused["task"][1].lower() or "read only" in refused["task"][1].lower(), refused
 
 
+def test_a_category_with_its_own_model_is_rolled_out_by_that_model_of_dynamics_node(feeder, tmp_path):
+    from medor_bringup.processes import start_node, stop_nodes
+
+    feeder.sheet = dataclasses.replace(feeder.sheet, category="Shirt")
+    feeder.publish_mesh()
+    dynamics = start_node("dynamics_node", {"extra_models": "mujoco"}, tmp_path)
+    planner = start_planner({"flattening_models": "Shirt=mujoco:3", "dry_run": True})
+    try:
+        spin_until(feeder.executor, lambda: feeder.decisions or planner.poll() is not None, 120.0)
+    finally:
+        output = stop_process(planner)
+        stop_nodes([dynamics])
+    assert feeder.decisions and feeder.decisions[0].num_candidates == 3 + 1, output  # + the no-op
+    assert "Shirt: mujoco with 3" in output and "4 candidates rolled out with mujoco" in output, output
+    assert "predicted 4 rollouts with mujoco" in dynamics.tail(), dynamics.tail()
+
+
+@pytest.mark.parametrize("node, override, words", [
+    ("planner_node", "flattening_models:=Sock=mujoco:40", "parameter flattening_models: entry 'Sock=mujoco:40'"),
+    ("planner_node", "flattening_models:=Shirt=mujoco", "parameter flattening_models: entry 'Shirt=mujoco': "
+                                                        "candidates '' is not a number"),
+    ("dynamics_node", "extra_models:=physx", "parameter extra_models: 'physx' is not one of"),
+])
+def test_a_bad_per_category_model_fails_at_start_up_naming_the_parameter_and_entry(node, override, words):
+    from medor_bringup.processes import node_command
+
+    result = subprocess.run(node_command(node, {}) + ["-p", override], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and f"{node}: error: {words}" in result.stderr, result.stderr
+
+
 def test_max_place_distance_sets_the_samplers_longest_pull():
     from medor_planner.planner_node import PARAMETERS, PlannerNode
 

@@ -27,9 +27,12 @@ each on its own ROS domain. Methods that need a perception model the category la
 as missing. Outputs: ``results.jsonl``, ``table.md`` (the paper's layout, its numbers beside ours),
 ``ni_<category>.png``, ``episodes/<method>-<category>-<task>-<state>.png`` (depth strips).
 ``--smoke``: one Shirt flattening state, one action, Random and Oracle, XPBD and small settings.
-``--model`` and ``--candidates`` hold for every category unless ``--category-model CATEGORY=MODEL``
-and ``--category-candidates CATEGORY=N`` give one its own (each (category, task, method) has a
-graph of its own, so a category's dynamics_node runs its model).
+Without ``--model``, ``--candidates`` and ``--category-*`` the planner runs its shipped
+per-category choice (planner.yaml's ``flattening_models``: Shirt with the ``mujoco`` model and 40
+candidates, the rest XPBD and 500; docs/planning.md). ``--model`` and ``--candidates`` instead hold
+for every category unless ``--category-model CATEGORY=MODEL`` and ``--category-candidates
+CATEGORY=N`` give one its own (each (category, task, method) has a graph of its own, so a
+category's dynamics_node runs its model). Random and the Ceiling take no per-category choice.
 """
 
 from __future__ import annotations
@@ -79,6 +82,9 @@ class EvalSettings:
     checkpoint: str = ""
     category_models: dict = field(default_factory=dict)  # category -> dynamics model, overriding ``model``
     category_candidates: dict = field(default_factory=dict)  # category -> candidates, overriding ``candidates``
+    # the planner keeps its shipped per-category models (planner.yaml's flattening_models: e.g. Shirt
+    # with mujoco and 40 candidates); False when --model, --candidates or --category-* choose instead
+    shipped_models: bool = True
     resolution: float = 0.018
     move_steps: int = 50
     settle_steps: int = 30
@@ -275,6 +281,8 @@ class Graph:
         params = {"mesh_topic": self.mesh_topic, "task": self.task, "seed": seed, "max_actions": settings.actions,
                   "method": self.method, "num_candidates": settings.candidates_for(self.category),
                   "goal_timeout_s": settings.timeout_s, "rollouts_timeout_s": settings.timeout_s}
+        if not settings.shipped_models or self.method in ("random", "ceiling"):
+            params[f"{self.task}_models"] = '""'  # every category: the graph's model and these candidates
         params.update(settings.planner_params)
         if self.method == "random":
             params.update(num_candidates=1, include_noop=False)
@@ -437,10 +445,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--actions", type=int, default=3)
     parser.add_argument("--early-stop", action="store_true", help=f"stop an episode at NI >= {EARLY_STOP_NI}")
-    parser.add_argument("--candidates", type=int, default=500)
+    parser.add_argument("--candidates", type=int, help="candidates per decision (default 500), for every category: "
+                        "the planner's shipped per-category choice (planner.yaml's flattening_models) is dropped")
     parser.add_argument("--ceiling-candidates", type=int, default=20)
-    parser.add_argument("--model", default="xpbd", choices=MODELS,
-                        help="dynamics_node's model; with mujoco use --candidates in the tens (one simulation each)")
+    parser.add_argument("--model", choices=MODELS,
+                        help="dynamics_node's model (default xpbd) for every category, the shipped per-category "
+                             "choice dropped; with mujoco use --candidates in the tens (one simulation each)")
     parser.add_argument("--category-model", action="append", default=[], metavar="CATEGORY=MODEL",
                         help="the model of one category, e.g. Shirt=mujoco (docs/planning.md: the measured choice)")
     parser.add_argument("--category-candidates", action="append", default=[], metavar="CATEGORY=N",
@@ -460,17 +470,22 @@ def main(argv: list[str] | None = None) -> int:
                         help="one Shirt flattening state, one action, Random and Oracle, small settings (CI)")
     parser.add_argument("--worker-spec", type=Path, help=argparse.SUPPRESS)  # a worker process's episodes
     args = parser.parse_args(argv)
+    shipped_models = args.model is None and args.candidates is None and not args.category_model \
+        and not args.category_candidates
+    args.model = args.model or EvalSettings.model
+    args.candidates = args.candidates or EvalSettings.candidates
     if args.smoke:
         args.categories, args.tasks, args.methods, args.states, args.actions = ["Shirt"], ["flattening"], \
             ["random", "oracle"], 1, 1
         args.candidates, args.resolution, args.move_steps, args.settle_steps = 50, 0.03, 20, 10
+        shipped_models = False
     settings = EvalSettings(actions=args.actions, candidates=args.candidates, ceiling_candidates=args.ceiling_candidates,
                             model=args.model, checkpoint=args.checkpoint, resolution=args.resolution,
                             category_models=parse_category_values(args.category_model, parser, "--category-model",
                                                                   str, MODELS),
                             category_candidates=parse_category_values(args.category_candidates, parser,
                                                                       "--category-candidates", positive_int),
-                            early_stop=args.early_stop,
+                            shipped_models=shipped_models, early_stop=args.early_stop,
                             move_steps=args.move_steps, settle_steps=args.settle_steps,
                             bending_stiffness=args.bending_stiffness,
                             dynamics_params=parse_node_params(args.dynamics_param, parser, "--dynamics-param"),

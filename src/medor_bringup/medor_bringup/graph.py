@@ -14,7 +14,11 @@ above); C_max is that of the same garment's flattened pose, computed here as the
 a PNG strip of the depth frames with each chosen action (and, with perception, the reconstructed
 planning mesh of each frame below it) and ``summary.json``, then stops every process. A node that dies, or a step that times out, stops the graph with its output shown.
 
-Usage: ``medor-graph [--category Shirt] [--seed 2] [--actions 3] [--candidates 500] [--model xpbd]``
+The planner plans with the shipped configuration (planner.yaml, dynamics.yaml: per category its
+dynamics model and candidates, ``flattening_models``); ``--model`` or ``--candidates`` give every
+category that model and count instead.
+
+Usage: ``medor-graph [--category Shirt] [--seed 5] [--actions 3] [--candidates 500] [--model xpbd]``
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ import time
 from pathlib import Path
 
 from medor_bringup.processes import NodeProcess, parse_node_params, start_node, start_program, stop_nodes
+from medor_core.types import DYNAMICS_MODELS
 
 #: Topics the graph records, with their types: the recorder subscribes to them before any node starts
 #: (with the graph's own QoS, medor_core.qos), so it misses nothing.
@@ -68,9 +73,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=5)  # a crumpled start under the default physics (C_0 / C_max 0.54)
     parser.add_argument("--actions", type=int, default=3)
     parser.add_argument("--initial-state-mode", default="random", choices=("random", "drop", "flat", "folded"))
-    parser.add_argument("--candidates", type=int, default=500)
-    parser.add_argument("--model", default="xpbd", choices=("xpbd", "gnn", "mujoco"),
-                        help="dynamics_node's model; with mujoco use --candidates in the tens (one simulation each)")
+    parser.add_argument("--candidates", type=int,
+                        help="candidates per decision (default: planner.yaml's, 500, or its per-category choice)")
+    parser.add_argument("--model", choices=DYNAMICS_MODELS,
+                        help="dynamics_node's model (default: dynamics.yaml's, xpbd, or planner.yaml's per-category "
+                             "choice, flattening_models); with mujoco use --candidates in the tens (one simulation each)")
     parser.add_argument("--checkpoint", default="")
     parser.add_argument("--dynamics-param", action="append", default=[], metavar="NAME:=VALUE",
                         help="another dynamics_node parameter, e.g. dtype:=bfloat16 or compile:=true (repeatable)")
@@ -155,8 +162,8 @@ def main(argv: list[str] | None = None) -> int:
                                 "resolution": args.resolution, "move_steps": args.move_steps,
                                 "settle_steps": args.settle_steps, "state_file": log_dir / "sim_state.npz",
                                 **sim_params}, log_dir),
-        start_node("dynamics_node", {"model": args.model, "checkpoint": args.checkpoint or '""', **dynamics_params},
-                   log_dir),
+        start_node("dynamics_node", {**({"model": args.model} if args.model else {}),
+                                     "checkpoint": args.checkpoint or '""', **dynamics_params}, log_dir),
     ]
     if perception:
         nodes.append(start_node("perception_node", {"category": args.category, **perception_params}, log_dir))
@@ -199,9 +206,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         mesh, frame = observation_at(0)
         # the planner starts only now, so that this first frame is the state before any action
-        nodes.append(start_node("planner_node", {"mesh_topic": MESH_TOPIC if perception else CLOTH_STATE_TOPIC,
-                                                 "num_candidates": args.candidates, "max_actions": args.actions,
-                                                 "method": "medor" if perception else "oracle"}, log_dir))
+        planner = {"mesh_topic": MESH_TOPIC if perception else CLOTH_STATE_TOPIC, "max_actions": args.actions,
+                   "method": "medor" if perception else "oracle"}
+        if args.model or args.candidates:  # the graph's model and candidates for every category
+            planner.update({"flattening_models": '""', **({"num_candidates": args.candidates} if args.candidates
+                                                            else {})})
+        nodes.append(start_node("planner_node", planner, log_dir))
         coverage_0 = coverage(mesh)
         coverages, states, timings = [], [], []
         frames, titles, actions = [frame], [f"start: C {coverage_0:.4f} m², C_max {coverage_max:.4f}"], []

@@ -271,6 +271,7 @@ def rollout_request_to_msg(request: RolloutRequest) -> medor_srv.PredictRollouts
         msg.pick_vertices = request.pick_vertices.astype(np.int32)
     msg.num_pull_steps = request.num_pull_steps
     msg.num_settle_steps = request.num_settle_steps
+    msg.model = request.model
     return msg
 
 
@@ -287,6 +288,7 @@ def rollout_request_from_msg(msg: medor_srv.PredictRollouts.Request) -> RolloutR
             pick_vertices=_optional_rows("pick_vertices", msg.pick_vertices, np.int64, 1, k),
             num_pull_steps=int(msg.num_pull_steps),
             num_settle_steps=int(msg.num_settle_steps),
+            model=msg.model,
         )
 
 

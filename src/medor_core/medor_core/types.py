@@ -24,6 +24,8 @@ SHEET = "Sheet"
 CLOTH_KINDS = CATEGORIES + (SHEET,)
 #: Tasks of the paper.
 TASKS = ("flattening", "canonicalization")
+#: The dynamics models dynamics_node serves (medor_dynamics.predictor.make_model).
+DYNAMICS_MODELS = ("xpbd", "gnn", "mujoco")
 #: Initial-state modes of an episode reset (see ``medor_msgs/srv/ResetEpisode``).
 INITIAL_STATE_MODES = ("random", "drop", "flat", "test_set", "folded")
 #: Where a mesh came from (``medor_msgs/msg/ClothMesh`` SOURCE_* constants), or "".
@@ -344,6 +346,7 @@ class RolloutRequest:
     picks, places: (K, 3) float32, metres, mesh frame; K >= 1.
     pick_vertices: (K,) int64 indices into the mesh, or None (nearest vertex to each pick).
     num_pull_steps, num_settle_steps: model steps, 0 = the model's default (10 and 6).
+    model: the dynamics model to roll out with, "" = the service's default.
     """
 
     mesh: ClothMesh
@@ -352,6 +355,7 @@ class RolloutRequest:
     pick_vertices: np.ndarray | None = None
     num_pull_steps: int = 0
     num_settle_steps: int = 0
+    model: str = ""
 
     def __post_init__(self) -> None:
         picks = _array("picks", self.picks, np.float32, (None, 3))

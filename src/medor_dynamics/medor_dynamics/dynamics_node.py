@@ -5,7 +5,9 @@ The model is chosen by the ``model`` parameter: ``xpbd`` (physics, no weights, t
 candidate: for tens of candidates, ``mujoco_max_candidates``; it ranks the candidates of stiff
 crumpled garments where XPBD and the GNN do not, docs/planning.md) or ``gnn`` with ``checkpoint`` (a
 model.pt of medor-train-dynamics; ``compile: true`` runs it through torch.compile, compiled before
-the service starts). Requests are rolled out one at a time by the node's worker thread, never in the
+the service starts). ``extra_models`` (e.g. ``mujoco``) are loaded too and answer the requests that
+name one (PredictRollouts' ``model``; planner_node's ``flattening_models`` asks for them per garment
+category); a request naming a model not served is refused. Requests are rolled out one at a time by the node's worker thread, never in the
 service callback, which only hands the request over and awaits the answer. A request beyond the
 limits (``max_actions``, ``max_vertices``, ``max_vertex_rollouts`` = K x N, ``max_steps``) or
 malformed (wrong array sizes, non-finite values, K = 0, no faces) gets ``success: false`` and the
@@ -29,11 +31,18 @@ from rclpy.node import Node
 from medor_core import codecs
 from medor_core.heartbeat import start_heartbeat
 from medor_core.node_main import run_node
-from medor_core.parameters import ParameterSpec, declare_parameters, refuse_unappliable_changes
+from medor_core.parameters import ParameterError, ParameterSpec, declare_parameters, refuse_unappliable_changes
 from medor_core.topics import DYNAMICS_HEARTBEAT_TOPIC, PREDICT_ROLLOUTS_SERVICE
 from medor_core.types import InvalidDataError
 from medor_core.worker import Worker, await_job
-from medor_dynamics.predictor import MODELS, XPBD_CALIBRATION, PredictorLimits, RolloutPredictor, make_model
+from medor_dynamics.predictor import (
+    MODELS,
+    XPBD_CALIBRATION,
+    PredictorLimits,
+    RolloutPredictor,
+    make_model,
+    parse_model_names,
+)
 from medor_dynamics.physics_model import PhysicsModelConfig
 from medor_dynamics.rollout import DEFAULT_PULL_STEPS, DEFAULT_SETTLE_STEPS, RolloutConfig
 
@@ -41,6 +50,8 @@ _LIMITS = PredictorLimits()
 PARAMETERS = [
     ParameterSpec("model", "xpbd", "dynamics model: xpbd (no weights), mujoco (simulated candidates, no weights) "
                   "or gnn", choices=MODELS),
+    ParameterSpec("extra_models", "", "further models served to requests that name one (PredictRollouts' model; "
+                  "the planner's flattening_models), comma-separated, e.g. mujoco; \"\": only model"),
     ParameterSpec("checkpoint", "", "model.pt of medor-train-dynamics, for model gnn"),
     ParameterSpec("xpbd_params_file", XPBD_CALIBRATION, "model xpbd: per-category parameters of "
                   "medor-calibrate-xpbd (a path, or a file name of share/medor_dynamics/config); empty: the defaults"),
@@ -74,16 +85,24 @@ class DynamicsNode(Node):
         values = declare_parameters(self, PARAMETERS, argv)
         refuse_unappliable_changes(self, PARAMETERS)
         torch.set_num_threads(values["torch_threads"])
-        model = make_model(values["model"], values["checkpoint"], values["device"], values["compile"],
-                           values["xpbd_params_file"],
-                           PhysicsModelConfig(max_candidates=values["mujoco_max_candidates"],
-                                              workers=values["mujoco_workers"]))
+        try:
+            extra_models = parse_model_names(values["extra_models"])
+        except ValueError as error:
+            raise ParameterError(f"parameter {error}") from None
+        if values["compile"] and "gnn" not in (values["model"], *extra_models):
+            raise ParameterError(f"parameter compile: only model 'gnn' is compiled; use compile false with "
+                                 f"{values['model']!r}")
+        physics = PhysicsModelConfig(max_candidates=values["mujoco_max_candidates"], workers=values["mujoco_workers"])
+        models = {name: make_model(name, values["checkpoint"], values["device"],
+                                   values["compile"] and name == "gnn", values["xpbd_params_file"], physics)
+                  for name in dict.fromkeys((values["model"], *extra_models))}
         config = RolloutConfig(pull_steps=values["pull_steps"], settle_steps=values["settle_steps"],
                                chunk_size=values["chunk_size"], device=values["device"], dtype=values["dtype"])
         limits = PredictorLimits(max_actions=values["max_actions"], max_vertices=values["max_vertices"],
                                  max_vertex_rollouts=values["max_vertex_rollouts"], max_steps=values["max_steps"],
                                  max_abs_coordinate=values["max_abs_coordinate"])
-        self.predictor = RolloutPredictor(model, config, limits)
+        self.predictor = RolloutPredictor(models.pop(values["model"]), config, limits, values["model"], models)
+        served = ", ".join(self.predictor.served)
         self.worker = Worker("dynamics_node worker")
         if values["compile"]:
             begin = time.perf_counter()
@@ -91,8 +110,10 @@ class DynamicsNode(Node):
             self.get_logger().info(f"compiled the {values['model']} model in {time.perf_counter() - begin:.1f} s")
         self.create_service(PredictRollouts, PREDICT_ROLLOUTS_SERVICE, self.on_request,
                             callback_group=MutuallyExclusiveCallbackGroup())
-        self.heartbeat = start_heartbeat(self, DYNAMICS_HEARTBEAT_TOPIC, f"dynamics_node ({values['model']})")
-        self.get_logger().info(f"serving {PREDICT_ROLLOUTS_SERVICE} with model {values['model']} on {values['device']}")
+        self.heartbeat = start_heartbeat(self, DYNAMICS_HEARTBEAT_TOPIC, f"dynamics_node ({served})")
+        self.get_logger().info(f"serving {PREDICT_ROLLOUTS_SERVICE} with model {values['model']}"
+                               + (f" (and {', '.join(extra_models)} on request)" if extra_models else "")
+                               + f" on {values['device']}")
 
     async def on_request(self, request, response):
         try:
@@ -109,7 +130,8 @@ class DynamicsNode(Node):
             return codecs.rollout_error_to_response(f"{type(error).__name__}: {error}", response)
         if result is None or self.worker.stopping.is_set():  # cancelled, or a mujoco request cut short
             return codecs.rollout_error_to_response("dynamics_node is shutting down", response)
-        self.get_logger().info(f"predicted {result.final_positions.shape[0]} rollouts in {result.compute_time_s:.2f} s")
+        self.get_logger().info(f"predicted {result.final_positions.shape[0]} rollouts with "
+                               f"{rollout_request.model or self.predictor.name} in {result.compute_time_s:.2f} s")
         return codecs.rollout_result_to_response(result, response)
 
     def destroy_node(self):

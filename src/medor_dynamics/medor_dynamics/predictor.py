@@ -6,7 +6,10 @@ checkpoint)`` loads a checkpoint of ``medor-train-dynamics`` (weights_only) and 
 with the file and field named when it is missing or malformed; ``make_model("xpbd",
 xpbd_params_file=...)`` uses the per-category parameters of ``medor-calibrate-xpbd``
 (``CategoryModels``); ``compile=True`` runs the GNN through torch.compile, which
-``RolloutPredictor.warm_up`` then compiles before the first request.
+``RolloutPredictor.warm_up`` then compiles before the first request. A ``RolloutPredictor`` may
+serve further models besides its default one (``others``), chosen by the request's ``model``: the
+planner asks for the ``mujoco`` model for the categories where it plans better (planner_node's
+``flattening_models``).
 """
 
 from __future__ import annotations
@@ -18,12 +21,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from medor_core.types import InvalidDataError, RolloutRequest, RolloutResult
+from medor_core.types import DYNAMICS_MODELS, InvalidDataError, RolloutRequest, RolloutResult
 from medor_dynamics.gnn import load_checkpoint
 from medor_dynamics.rollout import RolloutConfig, predict, warm_up
 from medor_dynamics.xpbd import XpbdModel
 
-MODELS = ("xpbd", "gnn", "mujoco")
+MODELS = DYNAMICS_MODELS
 #: The shipped ``medor-calibrate-xpbd`` file (share/medor_dynamics/config), the nodes' default.
 XPBD_CALIBRATION = "xpbd_calibrated.yaml"
 
@@ -94,33 +97,70 @@ class PredictorLimits:
     max_abs_coordinate: float = 10.0  # m: geometry further out is not a cloth on a table
 
 
+def parse_model_names(text: str, field: str = "extra_models") -> tuple[str, ...]:
+    """``"mujoco"`` or ``"mujoco, gnn"`` (a comma-separated string, "" = none) as model names; an unknown
+    or repeated name raises ValueError naming ``field``. (A string rather than a string array: ROS 2
+    cannot type an empty array given in a parameters file or by ``-p name:=[]``.)"""
+    names = tuple(name.strip() for name in text.split(",") if name.strip())
+    for name in names:
+        if name not in MODELS:
+            raise ValueError(f"{field}: {name!r} is not one of {MODELS}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"{field}: {text!r} names a model twice")
+    return names
+
+
 class RolloutPredictor:
-    def __init__(self, model, config: RolloutConfig = RolloutConfig(), limits: PredictorLimits = PredictorLimits()):
+    """Answers rollout requests with ``model`` (named ``name``), or with one of ``others`` ({name:
+    model}) when a request names it (``RolloutRequest.model``; "" = ``model``)."""
+
+    def __init__(self, model, config: RolloutConfig = RolloutConfig(), limits: PredictorLimits = PredictorLimits(),
+                 name: str = "", others: dict | None = None):
         self.model = model
+        self.name = name
+        self.others = dict(others or {})
         self.config = config
         self.limits = limits
+
+    @property
+    def served(self) -> tuple[str, ...]:
+        """The names of the models a request may ask for (the default one first)."""
+        return ((self.name,) if self.name else ()) + tuple(name for name in self.others if name != self.name)
+
+    def model_for(self, request: RolloutRequest):
+        """The model that answers ``request``; InvalidDataError when it names one not served here."""
+        if not request.model or request.model == self.name:
+            return self.model
+        if request.model in self.others:
+            return self.others[request.model]
+        serving = ", ".join(self.served) or "one unnamed model"
+        raise InvalidDataError(f"model: {request.model!r} is not served here (serving {serving}): add it to "
+                               "dynamics_node's extra_models")
 
     def __call__(self, request: RolloutRequest, should_stop=None) -> RolloutResult:
         """Raises InvalidDataError for requests the model cannot take. ``should_stop() -> bool``: a
         model that simulates candidate by candidate (``mujoco``) stops early when it turns true."""
         self.check(request)
-        if hasattr(self.model, "predict_request"):
-            return self.model.predict_request(request, should_stop)
-        model = self.model.for_category(request.mesh.category) if isinstance(self.model, CategoryModels) else self.model
+        model = self.model_for(request)
+        if hasattr(model, "predict_request"):
+            return model.predict_request(request, should_stop)
+        model = model.for_category(request.mesh.category) if isinstance(model, CategoryModels) else model
         with torch.no_grad():
             return predict(model, request, self.config)
 
     def close(self) -> None:
-        """Free what the model holds (the ``mujoco`` model's worlds and worker threads)."""
-        if hasattr(self.model, "close"):
-            self.model.close()
+        """Free what the models hold (the ``mujoco`` model's worlds and worker threads)."""
+        for model in (self.model, *self.others.values()):
+            if hasattr(model, "close"):
+                model.close()
 
     def check(self, request: RolloutRequest) -> None:
         """Raises InvalidDataError naming why ``request`` is beyond this predictor (cheap: no rollout)."""
         if request.mesh.num_faces == 0:
             raise InvalidDataError("mesh: has no faces, so no mesh edges")
-        if hasattr(self.model, "check"):
-            self.model.check(request)
+        model = self.model_for(request)
+        if hasattr(model, "check"):
+            model.check(request)
         if request.num_actions > self.limits.max_actions:
             raise InvalidDataError(f"num_actions: {request.num_actions} exceeds max_actions {self.limits.max_actions}")
         if request.mesh.num_vertices > self.limits.max_vertices:
@@ -143,6 +183,6 @@ class RolloutPredictor:
     def warm_up(self) -> None:
         """Compile (a compiled GNN) or fill the caches now, on a small grid, not in the first request
         (nothing to do for the ``mujoco`` model)."""
-        if hasattr(self.model, "predict_request"):
-            return
-        warm_up(self.model.default if isinstance(self.model, CategoryModels) else self.model, self.config)
+        for model in (self.model, *self.others.values()):
+            if not hasattr(model, "predict_request"):
+                warm_up(model.default if isinstance(model, CategoryModels) else model, self.config)

@@ -7,6 +7,11 @@ planner_node:
     flattening_reward: discs     # discs (paper) | area (the predicted mesh's projected triangles)
     coverage_radius: 0.01        # discs: m per vertex (paper)
     num_candidates: 500          # paper: 500 + a no-op (may change at run time)
+    # per garment category its own dynamics model (dynamics_node's model or extra_models) and
+    # candidates, for one task: "CATEGORY=MODEL:CANDIDATES, ..."; other categories: dynamics_node's
+    # model and num_candidates
+    flattening_models: ""
+    canonicalization_models: ""
     seed: 0
     include_noop: true           # the paper adds a no-op; the Random baseline does not
     pick_strategy: corners       # corners (Harris corners of the silhouette, as the data) | bbox (reference code)

@@ -9,7 +9,8 @@ scoring happen inside ``handle``.
 
 One decision: on the newest valid mesh (stamp at or after ``ready_after``: the first frame the
 last goal's result named), with a camera and both peers available, sample K candidates + a no-op
-and request their rollouts; score the answer, publish the decision and send the best as a goal;
+and request their rollouts (K and the dynamics model asked for: the mesh category's
+``PlannerConfig.category_models`` entry, else ``num_candidates`` and the service's default); score the answer, publish the decision and send the best as a goal;
 when the goal ends, publish how and plan again on a frame taken after it. A dry run publishes
 the decision and sends nothing, then waits for a newer mesh (replaying a bag). What goes wrong is
 logged and planned around, never fatal: a mesh or an answer that is malformed or beyond the
@@ -178,6 +179,7 @@ class _Pending:
     candidates: Candidates
     sampling_s: float
     requested_at: float
+    model: str = ""  # the dynamics model asked for, "" = the service's default
     decision: PlannerDecision | None = None
     sent_at: float = 0.0
     heard_at: float = 0.0
@@ -284,7 +286,9 @@ class PlannerLoop:
         commands = [PublishPlan(plan, pending.mesh.frame_id),
                     Log("info", f"decision {decision.index}: pick {_xyz(plan.action.pick)} place "
                                 f"{_xyz(plan.action.place)}, predicted reward {plan.reward:.4f} "
-                                f"(no-op {noop:.4f}), rollouts {rollouts_s:.1f} s, scoring {scoring_s:.1f} s")]
+                                f"(no-op {noop:.4f}), {decision.num_candidates} candidates rolled out "
+                                f"with {pending.model or 'the default model'} in {rollouts_s:.1f} s, "
+                                f"scoring {scoring_s:.1f} s")]
         if self.config.dry_run:
             self.pending = None
             self.ready_after_ns = pending.mesh.stamp_ns + 1
@@ -405,12 +409,15 @@ class PlannerLoop:
         self._waiting_said = ""
         begin = self.clock()
         mesh = self.mesh
-        candidates = sample_actions(mesh, self.camera, self.rng, self.config.planner.sampler)
+        planner = self.config.planner
+        candidates = sample_actions(mesh, self.camera, self.rng, planner.sampler_for(mesh.category))
         request_id = self._next_request
         self._next_request += 1
-        self.pending = _Pending(request_id, mesh, candidates, sampling_s=self.clock() - begin, requested_at=self.clock())
+        model = planner.model_for(mesh.category)
+        self.pending = _Pending(request_id, mesh, candidates, sampling_s=self.clock() - begin, requested_at=self.clock(),
+                                model=model)
         self.phase = Phase.WAITING_FOR_ROLLOUTS
-        return [RequestRollouts(request_id, rollout_request(mesh, candidates))]
+        return [RequestRollouts(request_id, rollout_request(mesh, candidates, model))]
 
     def _waiting_for(self) -> str:
         if self.camera is None:

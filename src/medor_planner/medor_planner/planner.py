@@ -5,20 +5,29 @@ with the dynamics model, score the predicted final meshes, take the best.
 service (planner_node) or the rollout engine in-process. Canonicalization goals are built from
 the mesh's rest (canonical) pose: rotated by each symmetry yaw, laid front up and pressed flat onto
 the table (the reference code drops them in the dynamics model at 10 g; pressing flat is the limit
-of that drop, without its cost).
+of that drop, without its cost). ``PlannerConfig.category_models`` gives a garment category its own
+dynamics model and candidate count (``parse_model_choices``: planner_node's ``flattening_models``).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Callable
+from dataclasses import dataclass, field, replace
+from typing import Callable, Mapping
 
 import numpy as np
 
 from medor_core.camera import PinholeCamera
 from medor_core.canonical import lying_pose, symmetry_yaws
 from medor_core.metrics import COVERAGE_RADIUS_M
-from medor_core.types import ClothMesh, InvalidDataError, PickPlaceAction, RolloutRequest, RolloutResult
+from medor_core.types import (
+    CATEGORIES,
+    DYNAMICS_MODELS,
+    ClothMesh,
+    InvalidDataError,
+    PickPlaceAction,
+    RolloutRequest,
+    RolloutResult,
+)
 from medor_core.workspace import WORKSPACE_HALF_EXTENT_M
 from medor_planner.rewards import batched_coverage, batched_projected_area, canonicalization_reward
 from medor_planner.sampler import Candidates, SamplerConfig, sample_actions
@@ -30,6 +39,38 @@ GOAL_HEIGHT_M = 0.003  # pressed-flat goal vertices rest this high (half the clo
 
 
 @dataclass(frozen=True)
+class ModelChoice:
+    """The dynamics model (one of ``DYNAMICS_MODELS``) and the candidates per decision for a category."""
+
+    model: str
+    candidates: int
+
+
+def parse_model_choices(text: str, field_name: str) -> dict[str, ModelChoice]:
+    """``"Shirt=mujoco:40, Dress=mujoco:40"`` (comma-separated ``CATEGORY=MODEL:CANDIDATES``; "" = none) as
+    {category: ModelChoice}. Raises ValueError naming ``field_name`` and the bad entry. (A string rather
+    than a string array: ROS 2 cannot type an empty array given in a parameters file.)"""
+    choices = {}
+    for entry in (item.strip() for item in text.split(",")):
+        if not entry:
+            continue
+        category, _, rest = entry.partition("=")
+        model, _, count = rest.partition(":")
+        category, model, count = category.strip(), model.strip(), count.strip()
+        if category not in CATEGORIES:
+            raise ValueError(f"{field_name}: entry {entry!r}: expected CATEGORY=MODEL:CANDIDATES, CATEGORY one of "
+                             f"{', '.join(CATEGORIES)}")
+        if model not in DYNAMICS_MODELS:
+            raise ValueError(f"{field_name}: entry {entry!r}: model {model!r} is not one of {', '.join(DYNAMICS_MODELS)}")
+        if not count.isdigit() or not 1 <= int(count) <= 4096:
+            raise ValueError(f"{field_name}: entry {entry!r}: candidates {count!r} is not a number in [1, 4096]")
+        if category in choices:
+            raise ValueError(f"{field_name}: {category} is named twice")
+        choices[category] = ModelChoice(model, int(count))
+    return choices
+
+
+@dataclass(frozen=True)
 class PlannerConfig:
     task: str = "flattening"
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
@@ -38,6 +79,18 @@ class PlannerConfig:
     # flattening reward: "discs" (paper: each vertex a disc of coverage_radius) or "area" (the area the
     # predicted mesh's triangles cover, the evaluation's own metric)
     flattening_reward: str = "discs"
+    # category -> the dynamics model and candidate count its meshes are planned with; other categories
+    # get the dynamics service's default model and ``sampler.num_candidates``
+    category_models: Mapping[str, ModelChoice] = field(default_factory=dict)
+
+    def sampler_for(self, category: str) -> SamplerConfig:
+        choice = self.category_models.get(category)
+        return self.sampler if choice is None else replace(self.sampler, num_candidates=choice.candidates)
+
+    def model_for(self, category: str) -> str:
+        """The dynamics model to ask for ("" = the service's default)."""
+        choice = self.category_models.get(category)
+        return "" if choice is None else choice.model
 
 
 @dataclass(frozen=True, eq=False)
@@ -82,12 +135,13 @@ def best_plan(mesh: ClothMesh, candidates: Candidates, result: RolloutResult, co
                 rewards=rewards, candidates=candidates)
 
 
-def rollout_request(mesh: ClothMesh, candidates: Candidates) -> RolloutRequest:
+def rollout_request(mesh: ClothMesh, candidates: Candidates, model: str = "") -> RolloutRequest:
     return RolloutRequest(mesh=mesh, picks=candidates.picks, places=candidates.places,
-                          pick_vertices=candidates.pick_vertices)
+                          pick_vertices=candidates.pick_vertices, model=model)
 
 
 def plan(mesh: ClothMesh, camera: PinholeCamera, predict: Callable[[RolloutRequest], RolloutResult],
          rng: np.random.Generator, config: PlannerConfig = PlannerConfig()) -> Plan:
-    candidates = sample_actions(mesh, camera, rng, config.sampler)
-    return best_plan(mesh, candidates, predict(rollout_request(mesh, candidates)), config)
+    candidates = sample_actions(mesh, camera, rng, config.sampler_for(mesh.category))
+    return best_plan(mesh, candidates, predict(rollout_request(mesh, candidates, config.model_for(mesh.category))),
+                     config)

@@ -9,7 +9,10 @@ a /medor/pick_place action goal, /medor/decision messages, RViz markers on /medo
 responses, feedback and results come back as events through the action client's futures. The
 heartbeats of dynamics_node and of the executor tell the loop within a second when either
 vanishes (``kill -9`` included) and when it is back. ``dry_run: true`` plans and publishes
-decisions without sending goals (replaying a bag).
+decisions without sending goals (replaying a bag). ``flattening_models`` / ``canonicalization_models``
+(e.g. ``Shirt=mujoco:40``) give a garment category its own dynamics model and candidate count for
+that task: the planner asks dynamics_node for that model (one of its ``model`` and
+``extra_models``) and samples that many candidates.
 
 Run: ``python -m medor_planner.planner_node --ros-args --params-file <share>/medor_planner/config/planner.yaml``
 """
@@ -39,7 +42,7 @@ from medor_core.camera import CameraPairing
 from medor_core.heartbeat import PeerWatch
 from medor_core.metrics import COVERAGE_RADIUS_M
 from medor_core.node_main import run_node
-from medor_core.parameters import ParameterSpec, declare_parameters, refuse_unappliable_changes
+from medor_core.parameters import ParameterError, ParameterSpec, declare_parameters, refuse_unappliable_changes
 from medor_core.qos import EVENT_QOS, GOAL_SERVICE_QOS, LATCHED_STATE_QOS
 from medor_core.topics import (
     CAMERA_INFO_TOPIC,
@@ -53,6 +56,7 @@ from medor_core.topics import (
     PREDICT_ROLLOUTS_SERVICE,
 )
 from medor_core.types import (
+    DYNAMICS_MODELS,
     TASKS,
     DecisionState,
     InvalidDataError,
@@ -63,7 +67,7 @@ from medor_core.types import (
 from medor_core.worker import Worker
 from medor_planner import loop as events
 from medor_planner.loop import LoopConfig, MeshLimits, PlannerLoop
-from medor_planner.planner import FLATTENING_REWARDS, Plan, PlannerConfig
+from medor_planner.planner import FLATTENING_REWARDS, Plan, PlannerConfig, parse_model_choices
 from medor_planner.sampler import PICK_STRATEGIES, SamplerConfig
 
 _LIMITS = MeshLimits()
@@ -72,6 +76,11 @@ PARAMETERS = [
     ParameterSpec("task", "flattening", "flattening or canonicalization", choices=TASKS),
     ParameterSpec("num_candidates", 500, "sampled actions per decision (paper: 500), plus a no-op", low=1, high=4096,
                   read_only=False),
+    ParameterSpec("flattening_models", "", "flattening: CATEGORY=MODEL:CANDIDATES entries, comma-separated (e.g. "
+                  "Shirt=mujoco:40): that category's meshes are rolled out with that dynamics model (dynamics_node's "
+                  "model or extra_models) and that many candidates; other categories: dynamics_node's model and "
+                  "num_candidates"),
+    ParameterSpec("canonicalization_models", "", "canonicalization: as flattening_models"),
     ParameterSpec("seed", 0, "seed of the action sampler", low=0, high=2**32 - 1),
     ParameterSpec("flattening_reward", "discs", "flattening reward: discs (paper: a disc per vertex) or area (the "
                   "area of the predicted mesh's triangles, the evaluation's metric)", choices=FLATTENING_REWARDS),
@@ -87,7 +96,8 @@ PARAMETERS = [
                   "the dynamics service: /medor/predict_rollouts, or /sim/predict_rollouts (the simulator: a ceiling)"),
     ParameterSpec("method", "medor", "method name carried by goals and decisions (medor, oracle, vcd, ...)"),
     ParameterSpec("in_process", False, "run the rollout engine in this process instead of calling dynamics_node"),
-    ParameterSpec("model", "xpbd", "in-process model", choices=("xpbd", "gnn", "mujoco")),
+    ParameterSpec("model", "xpbd", "in-process model (the models of the task's *_models are loaded too)",
+                  choices=DYNAMICS_MODELS),
     ParameterSpec("checkpoint", "", "in-process gnn checkpoint"),
     ParameterSpec("xpbd_params_file", "xpbd_calibrated.yaml", "in-process xpbd: per-category parameters of "
                   "medor-calibrate-xpbd (as dynamics_node's; empty: the defaults)"),
@@ -116,6 +126,7 @@ class PlannerNode(Node):
         values = declare_parameters(self, PARAMETERS, argv)
         refuse_unappliable_changes(self, PARAMETERS)
         self.values = values
+        self.category_models = self.task_models(values)
         self.predict_locally = None
         if values["in_process"]:
             import torch
@@ -123,8 +134,11 @@ class PlannerNode(Node):
             from medor_dynamics.predictor import RolloutPredictor, make_model
 
             torch.set_num_threads(values["torch_threads"])
-            self.predict_locally = RolloutPredictor(make_model(values["model"], values["checkpoint"],
-                                                             xpbd_params_file=values["xpbd_params_file"]))
+            load = lambda name: make_model(name, values["checkpoint"],  # noqa: E731
+                                           xpbd_params_file=values["xpbd_params_file"])
+            others = {choice.model: None for choice in self.category_models.values() if choice.model != values["model"]}
+            self.predict_locally = RolloutPredictor(load(values["model"]), name=values["model"],
+                                                    others={name: load(name) for name in others})
         self.loop = PlannerLoop(self.loop_config(values), np.random.default_rng(values["seed"]), time.monotonic,
                                 dynamics_available=self.predict_locally is not None)
         self.worker = Worker("planner_node worker")
@@ -149,8 +163,20 @@ class PlannerNode(Node):
         self.peers = (self.predict_locally is not None, bool(values["dry_run"]))
         self.create_timer(TICK_PERIOD_S, self.on_tick, callback_group=group)
         self.add_post_set_parameters_callback(self.on_parameters_set)
+        chosen = "".join(f", {category}: {choice.model} with {choice.candidates}"
+                         for category, choice in self.category_models.items())
         self.get_logger().info(f"planning {values['task']} on {values['mesh_topic']} with "
-                               f"{values['num_candidates']} candidates" + (" (dry run)" if values["dry_run"] else ""))
+                               f"{values['num_candidates']} candidates{chosen}"
+                               + (" (dry run)" if values["dry_run"] else ""))
+
+    @staticmethod
+    def task_models(values: dict) -> dict:
+        """{category: ModelChoice} of the task's ``<task>_models``; ParameterError naming a bad entry."""
+        name = f"{values['task']}_models"
+        try:
+            return parse_model_choices(values[name], name)
+        except ValueError as error:
+            raise ParameterError(f"parameter {error}") from None
 
     @staticmethod
     def loop_config(values: dict) -> LoopConfig:
@@ -158,7 +184,8 @@ class PlannerNode(Node):
                                 pick_strategy=values["pick_strategy"],
                                 distance_range=(SamplerConfig.distance_range[0], values["max_place_distance"]))
         planner = PlannerConfig(task=values["task"], sampler=sampler, flattening_reward=values["flattening_reward"],
-                                coverage_radius=values["coverage_radius"])
+                                coverage_radius=values["coverage_radius"],
+                                category_models=PlannerNode.task_models(values))
         limits = MeshLimits(max_vertices=values["max_vertices"], max_abs_coordinate=values["max_abs_coordinate"])
         return LoopConfig(planner=planner, limits=limits, rollouts_timeout_s=values["rollouts_timeout_s"],
                           goal_timeout_s=values["goal_timeout_s"], retry_delay_s=values["retry_delay_s"],
