@@ -59,6 +59,18 @@ def test_a_vertex_in_no_face_stays_put_and_the_others_are_simulated_as_without_i
     np.testing.assert_array_equal(final[:, 1:], without)
 
 
+def test_an_edge_squeezed_at_the_start_is_no_divergence_when_it_opens_to_its_rest_length(model):
+    """A reconstructed start squeezes some edges to a millimetre; opening one is not a divergence."""
+    sheet = flat_sheet(6, 0.1)
+    squeezed = sheet.positions.astype(np.float64).copy()
+    squeezed[7] = squeezed[8] + [-0.001, 0.0, 0.0]  # edges 7-8 (rest 2 cm) squeezed to 1 mm
+    model.load(ClothBody.from_mesh(ClothMesh(positions=squeezed.astype(np.float32), faces=sheet.faces,
+                                             rest_positions=sheet.positions)), squeezed)
+    stretch = model.world.edge_stretch(sheet.positions.astype(np.float64))  # every edge at its rest length
+    assert stretch.max() == pytest.approx(1.0)  # against the start's 1 mm the opened edge 7-8 is 20 x
+    model.world.check_divergence(sheet.positions.astype(np.float64))
+
+
 def test_a_start_with_compressed_edges_stays_at_rest_only_with_start_edge_rest():
     sheet = flat_sheet(6, 0.1)
     squeezed = sheet.positions * np.array([0.9, 0.9, 1.0], np.float32)  # every edge 10 % short of its rest length

@@ -410,16 +410,21 @@ class MujocoClothWorld(ClothWorld):
     def set_gravity_scale(self, scale: float) -> None:
         self._model.opt.gravity[:] = (0.0, 0.0, -GRAVITY * scale)
 
-    def set_edge_rest_lengths(self, positions: np.ndarray) -> None:
+    def set_edge_rest_lengths(self, positions: np.ndarray, stretch_reference: np.ndarray | None = None) -> None:
         """Rest every stretch equality (``flexedge_length0``) at its edge's length in (V, 3)
         ``positions`` instead of the rest pose (and measure stretch against those lengths), so that a
-        cloth loaded there is at rest in stretch. Bending springs keep their rest lengths."""
+        cloth loaded there is at rest in stretch. Bending springs keep their rest lengths. With (V, 3)
+        ``stretch_reference`` (e.g. the rest pose) the divergence check measures stretch against the
+        longer of an edge's two lengths: an edge that ``positions`` squeeze to a millimetre (a
+        reconstructed mesh has such) is no divergence when it opens to its rest length."""
         import mujoco
 
         model = self._model
         flex_edges = slice(model.flex_edgeadr[0], model.flex_edgeadr[0] + model.flex_edgenum[0])
         model.flexedge_length0[flex_edges] = edge_lengths(positions, model.flex_edge[flex_edges] - self._vertex_start)
         self._rest_lengths = edge_lengths(positions, self._edges)
+        if stretch_reference is not None:
+            self._rest_lengths = np.maximum(self._rest_lengths, edge_lengths(stretch_reference, self._edges))
         mujoco.mj_forward(model, self._data)
 
     def positions(self) -> np.ndarray:

@@ -192,11 +192,14 @@ class MujocoDynamics:
 
     def load(self, body: ClothBody, positions: np.ndarray, world: MujocoClothWorld | None = None) -> None:
         """A fresh ``world`` (default: the first) at ``positions`` ((V, 3): of the body's vertices, at
-        rest); with ``edge_rest`` ``start`` every flex edge rests at its length there."""
+        rest); with ``edge_rest`` ``start`` every flex edge rests at its length there, and the
+        divergence check measures stretch against the longer of that and its rest-pose length (the
+        start of a reconstructed mesh squeezes some edges to 1-2 mm, and a pick that opens them
+        again was refused as diverged: 160 of the 200 candidates of 5 perceived Shirt starts)."""
         world = self.world if world is None else world
         world.load(body, positions)
         if self.config.edge_rest == "start":
-            world.set_edge_rest_lengths(positions)
+            world.set_edge_rest_lengths(positions, stretch_reference=body.rest_positions)
 
     def close(self) -> None:
         if self.pool is not None:
