@@ -28,9 +28,10 @@ as missing. Outputs: ``results.jsonl``, ``table.md`` (the paper's layout, its nu
 ``ni_<category>.png``, ``episodes/<method>-<category>-<task>-<state>.png`` (depth strips).
 ``--smoke``: one Shirt flattening state, one action, Random and Oracle, XPBD and small settings.
 Without ``--model``, ``--candidates`` and ``--category-*`` the planner runs its shipped
-per-category choice (planner.yaml's ``flattening_models``: Shirt with the ``mujoco`` model and 40
-candidates, the rest XPBD and 500; docs/planning.md). ``--model`` and ``--candidates`` instead hold
-for every category unless ``--category-model CATEGORY=MODEL`` and ``--category-candidates
+per-category table (planner.yaml's ``flattening_models``; shipped empty: XPBD and 500 candidates
+for every category; ``--planner-param flattening_models:=Shirt=mujoco:40`` with ``--dynamics-param
+extra_models:=mujoco`` runs the Oracle's measured choice, docs/planning.md). ``--model`` and
+``--candidates`` instead hold for every category unless ``--category-model CATEGORY=MODEL`` and ``--category-candidates
 CATEGORY=N`` give one its own (each (category, task, method) has a graph of its own, so a
 category's dynamics_node runs its model). Random and the Ceiling take no per-category choice.
 """
@@ -82,8 +83,8 @@ class EvalSettings:
     checkpoint: str = ""
     category_models: dict = field(default_factory=dict)  # category -> dynamics model, overriding ``model``
     category_candidates: dict = field(default_factory=dict)  # category -> candidates, overriding ``candidates``
-    # the planner keeps its shipped per-category models (planner.yaml's flattening_models: e.g. Shirt
-    # with mujoco and 40 candidates); False when --model, --candidates or --category-* choose instead
+    # the planner keeps its shipped per-category models (planner.yaml's flattening_models); False when
+    # --model, --candidates or --category-* choose instead
     shipped_models: bool = True
     resolution: float = 0.018
     move_steps: int = 50
