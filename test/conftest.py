@@ -50,21 +50,16 @@ def spin_until(executor, condition, timeout: float) -> bool:
 
 
 def call_until_answered(executor, client, make_request, timeout: float = 60.0, attempt_s: float = 10.0):
-    """Wait for the service of ``client``, then send ``make_request()`` until one is answered; returns
-    the answer (None if none came within ``timeout``). The request must be harmless to repeat.
+    """Wait for the service of ``client``, then send ``make_request()`` until one is answered
+    (``medor_core.service_calls``: Fast DDS may drop the first answers of a fresh node); returns the
+    answer (None if none came within ``timeout``). The request must be harmless to repeat. A test's
+    first call through this makes its later calls safe."""
+    from medor_core.service_calls import call_until_answered as call
 
-    ``wait_for_service`` says only that the client has matched the server. Fast DDS drops a response
-    when the server has not matched the client's response reader within 100 ms of sending it
-    ("client will not receive response", ros2/rmw_fastrtps#390), which a loaded 2-core machine can
-    take just after start-up. A test's first call through this makes its later calls safe."""
     deadline = time.monotonic() + timeout
     if not client.wait_for_service(timeout_sec=timeout):
         return None
-    while time.monotonic() < deadline:
-        future = client.call_async(make_request())
-        if spin_until(executor, future.done, min(attempt_s, max(0.0, deadline - time.monotonic()))):
-            return future.result()
-    return None
+    return call(executor, client, make_request, max(0.0, deadline - time.monotonic()), attempt_s)
 
 
 def stop_process(process: subprocess.Popen, grace_s: float = 15.0) -> str:

@@ -54,6 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     from medor_core import codecs, qos, topics
     from medor_core.depth_strip import write_depth_strip
     from medor_core.metrics import coverage
+    from medor_core.service_calls import call_until_answered
     from medor_core.types import EpisodeRequest, PickPlaceAction
     from medor_core.workspace import WORKSPACE_HALF_EXTENT_M
 
@@ -72,11 +73,14 @@ def main(argv: list[str] | None = None) -> int:
         reset = node.create_client(ResetEpisode, topics.RESET_SERVICE)
         if not reset.wait_for_service(timeout_sec=args.timeout):
             raise RuntimeError("sim_node did not offer /sim/reset")
-        future = reset.call_async(codecs.episode_request_to_msg(
-            EpisodeRequest(category=args.category, seed=args.seed, initial_state_mode="random")))
-        if not spin_until(executor, future.done, args.timeout) or not future.result().success:
-            raise RuntimeError(f"reset failed: {future.result().message if future.done() else 'timed out'}")
-        print(f"demo: reset: {future.result().message}")
+        # resent after 120 s without an answer (Fast DDS may drop the first answers of a fresh node);
+        # the same seed makes the same episode, so a second reset is harmless
+        answer = call_until_answered(executor, reset, lambda: codecs.episode_request_to_msg(
+            EpisodeRequest(category=args.category, seed=args.seed, initial_state_mode="random")), args.timeout,
+            attempt_s=120.0)
+        if answer is None or not answer.success:
+            raise RuntimeError(f"reset failed: {answer.message if answer is not None else 'timed out'}")
+        print(f"demo: reset: {answer.message}")
 
         def observation_at(stamp_ns: int):
             """The latched frame of ``stamp_ns`` or later."""

@@ -65,6 +65,7 @@ from medor_bringup.evaluation import (
 )
 from medor_bringup.processes import NodeProcess, parse_node_params, start_node, stop_nodes
 from medor_core.domain import claim_domain
+from medor_core.service_calls import call_until_answered
 from medor_sim_bridge.world import DEFAULT_BENDING_STIFFNESS
 
 #: Garment seeds of the test states: seed * 100 000 + index (episodes.generate_test_state).
@@ -187,6 +188,18 @@ def missing_methods(methods, categories, tasks) -> dict[tuple, str]:
 
 # --- one worker: graphs and episodes ---------------------------------------------------------------
 
+#: A reset to a saved test state takes seconds; without an answer after this long it is sent again
+#: (Fast DDS may drop the first answers of a fresh node: medor_core.service_calls).
+RESET_ATTEMPT_S = 30.0
+
+
+def check_alive(nodes: list[NodeProcess], what: str) -> None:
+    """Raises RuntimeError naming the first of ``nodes`` that exited, and its output."""
+    for n in nodes:
+        if n.exited():
+            raise RuntimeError(f"{n.name} exited ({n.process.returncode}) waiting for {what}:\n{n.tail()}")
+
+
 class Watcher:
     """The runner's own node: the reset client and what it needs to see of the graph."""
 
@@ -233,9 +246,7 @@ class Watcher:
     def wait(self, condition, what: str, timeout: float, nodes: list[NodeProcess]) -> None:
         deadline = time.monotonic() + timeout
         while not condition():
-            for n in nodes:
-                if n.exited():
-                    raise RuntimeError(f"{n.name} exited ({n.process.returncode}) waiting for {what}:\n{n.tail()}")
+            check_alive(nodes, what)
             if time.monotonic() > deadline:
                 raise RuntimeError(f"timed out waiting for {what}")
             self.executor.spin_once(timeout_sec=0.05)
@@ -317,10 +328,12 @@ def run_episode(watcher: Watcher, graph: Graph, episode: Episode, state, out: Pa
     latest = max(watcher.full, default=-1)
     request = ResetEpisode.Request(category=episode.category, task=episode.task, initial_state_mode="test_set",
                                    test_state_index=episode.state)
-    future = watcher.reset.call_async(request)
-    watcher.wait(future.done, "the reset", settings.timeout_s, graph.processes())
-    if not future.result().success:
-        raise RuntimeError(f"reset to test state {episode.state} failed: {future.result().message}")
+    answer = call_until_answered(watcher.executor, watcher.reset, lambda: request, settings.timeout_s, RESET_ATTEMPT_S,
+                                 check=lambda: check_alive(graph.processes(), "the reset"))
+    if answer is None:
+        raise RuntimeError("timed out waiting for the reset")
+    if not answer.success:
+        raise RuntimeError(f"reset to test state {episode.state} failed: {answer.message}")
     watcher.wait(lambda: max(watcher.full, default=-1) > latest, "the reset frame", settings.timeout_s,
                  graph.processes())
     reset_stamp = max(watcher.full)
