@@ -7,13 +7,13 @@ crumpled garments where XPBD and the GNN do not, docs/planning.md) or ``gnn`` wi
 model.pt of medor-train-dynamics; ``compile: true`` runs it through torch.compile, compiled before
 the service starts). ``extra_models`` (e.g. ``mujoco``) are loaded too and answer the requests that
 name one (PredictRollouts' ``model``; planner_node's ``flattening_models`` asks for them per garment
-category); a request naming a model not served is refused. Requests are rolled out one at a time by the node's worker thread, never in the
-service callback, which only hands the request over and awaits the answer. A request beyond the
-limits (``max_actions``, ``max_vertices``, ``max_vertex_rollouts`` = K x N, ``max_steps``) or
-malformed (wrong array sizes, non-finite values, K = 0, no faces) gets ``success: false`` and the
-reason at once; the node keeps serving. A bad model, parameter or checkpoint fails at start-up
-naming the file and field. Once the model is ready the node publishes its heartbeat
-/medor/predict_rollouts/alive.
+category); a request naming a model not served is refused. Requests are rolled out one at a time by
+the node's worker thread, never in the service callback, which only hands the request over and
+awaits the answer. A request beyond the limits (``max_actions``, ``max_vertices``,
+``max_vertex_rollouts`` = K x N, ``max_steps``) or malformed (wrong array sizes, non-finite values,
+K = 0, no faces) gets ``success: false`` and the reason at once; the node keeps serving. A bad
+model, parameter or checkpoint fails at start-up naming the file and field. Once the model is ready
+the node publishes its heartbeat /medor/predict_rollouts/alive.
 
 Run: ``python -m medor_dynamics.dynamics_node --ros-args --params-file <share>/medor_dynamics/config/dynamics.yaml``
 """
