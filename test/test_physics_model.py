@@ -121,6 +121,9 @@ def test_a_predictor_serving_two_models_answers_each_request_with_the_one_it_nam
     with pytest.raises(InvalidDataError, match="'gnn' is not served here \\(serving xpbd, mujoco\\): add it to "
                                                "dynamics_node's extra_models"):
         predictor(RolloutRequest(**named, model="gnn"))
+    loaded = []
+    served = RolloutPredictor.serving(("xpbd", "mujoco", "xpbd"), lambda name: loaded.append(name) or name)
+    assert served.served == ("xpbd", "mujoco") and loaded == ["xpbd", "mujoco"]  # each loaded once, default first
     assert parse_model_names(" mujoco, gnn ") == ("mujoco", "gnn") and parse_model_names("") == ()
     for text, says in [("physx", "'physx' is not one of"), ("mujoco,mujoco", "names a model twice")]:
         with pytest.raises(ValueError, match="extra_models") as error:

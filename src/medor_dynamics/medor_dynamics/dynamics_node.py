@@ -93,15 +93,14 @@ class DynamicsNode(Node):
             raise ParameterError(f"parameter compile: only model 'gnn' is compiled; use compile false with "
                                  f"{values['model']!r}")
         physics = PhysicsModelConfig(max_candidates=values["mujoco_max_candidates"], workers=values["mujoco_workers"])
-        models = {name: make_model(name, values["checkpoint"], values["device"],
-                                   values["compile"] and name == "gnn", values["xpbd_params_file"], physics)
-                  for name in dict.fromkeys((values["model"], *extra_models))}
+        load = lambda name: make_model(name, values["checkpoint"], values["device"],  # noqa: E731
+                                       values["compile"] and name == "gnn", values["xpbd_params_file"], physics)
         config = RolloutConfig(pull_steps=values["pull_steps"], settle_steps=values["settle_steps"],
                                chunk_size=values["chunk_size"], device=values["device"], dtype=values["dtype"])
         limits = PredictorLimits(max_actions=values["max_actions"], max_vertices=values["max_vertices"],
                                  max_vertex_rollouts=values["max_vertex_rollouts"], max_steps=values["max_steps"],
                                  max_abs_coordinate=values["max_abs_coordinate"])
-        self.predictor = RolloutPredictor(models.pop(values["model"]), config, limits, values["model"], models)
+        self.predictor = RolloutPredictor.serving((values["model"], *extra_models), load, config, limits)
         served = ", ".join(self.predictor.served)
         self.worker = Worker("dynamics_node worker")
         if values["compile"]:

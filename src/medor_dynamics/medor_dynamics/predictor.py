@@ -122,6 +122,14 @@ class RolloutPredictor:
         self.config = config
         self.limits = limits
 
+    @classmethod
+    def serving(cls, names, load, config: RolloutConfig = RolloutConfig(),
+                limits: PredictorLimits = PredictorLimits()) -> RolloutPredictor:
+        """A predictor of the models ``names`` (the first is the default; a repeated name is loaded
+        once), each made by ``load(name)``."""
+        names = tuple(dict.fromkeys(names))
+        return cls(load(names[0]), config, limits, names[0], {name: load(name) for name in names[1:]})
+
     @property
     def served(self) -> tuple[str, ...]:
         """The names of the models a request may ask for (the default one first)."""

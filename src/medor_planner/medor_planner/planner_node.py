@@ -126,7 +126,8 @@ class PlannerNode(Node):
         values = declare_parameters(self, PARAMETERS, argv)
         refuse_unappliable_changes(self, PARAMETERS)
         self.values = values
-        self.category_models = self.task_models(values)
+        config = self.loop_config(values)
+        category_models = config.planner.category_models
         self.predict_locally = None
         if values["in_process"]:
             import torch
@@ -136,10 +137,9 @@ class PlannerNode(Node):
             torch.set_num_threads(values["torch_threads"])
             load = lambda name: make_model(name, values["checkpoint"],  # noqa: E731
                                            xpbd_params_file=values["xpbd_params_file"])
-            others = {choice.model: None for choice in self.category_models.values() if choice.model != values["model"]}
-            self.predict_locally = RolloutPredictor(load(values["model"]), name=values["model"],
-                                                    others={name: load(name) for name in others})
-        self.loop = PlannerLoop(self.loop_config(values), np.random.default_rng(values["seed"]), time.monotonic,
+            self.predict_locally = RolloutPredictor.serving(
+                (values["model"], *(choice.model for choice in category_models.values())), load)
+        self.loop = PlannerLoop(config, np.random.default_rng(values["seed"]), time.monotonic,
                                 dynamics_available=self.predict_locally is not None)
         self.worker = Worker("planner_node worker")
         self.cameras = CameraPairing()
@@ -164,7 +164,7 @@ class PlannerNode(Node):
         self.create_timer(TICK_PERIOD_S, self.on_tick, callback_group=group)
         self.add_post_set_parameters_callback(self.on_parameters_set)
         chosen = "".join(f", {category}: {choice.model} with {choice.candidates}"
-                         for category, choice in self.category_models.items())
+                         for category, choice in category_models.items())
         self.get_logger().info(f"planning {values['task']} on {values['mesh_topic']} with "
                                f"{values['num_candidates']} candidates{chosen}"
                                + (" (dry run)" if values["dry_run"] else ""))
