@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -86,3 +87,37 @@ def test_a_bad_dataset_is_refused_with_the_reason(dataset, tmp_path):
 
     assert main(["--data", str(dataset), "--out", str(tmp_path), "--category", "Dress", "--model", "tiny"]) == 2
     assert main(["--data", str(tmp_path / "nothing"), "--out", str(tmp_path), "--model", "tiny"]) == 2
+
+
+def test_a_run_started_from_a_model_begins_at_its_weights_and_refuses_a_mismatched_one(dataset, tmp_path, capsys):
+    """--init-from (fine-tuning a shipped model on new data): with a learning rate of 0 the new run's
+    model.pt carries the given model's parameters exactly; a model of another config is refused at
+    start-up naming the file and the field."""
+    from medor_perception.frames import FrameConfig
+    from medor_perception.model import load_checkpoint
+    from medor_perception.train import TrainConfig, main, train
+
+    frames = FrameConfig(image_size=64, wnf_queries=512, wnf_pool=4096, flow_queries=256)
+    config = TrainConfig(model="tiny", stage1_epochs=1, stage2_epochs=1, batch_size=4, learning_rate=3e-3,
+                         validation_fraction=0.25, workers=0)
+    train(dataset, tmp_path / "first", config, frames, progress=False)
+    given = dict(load_checkpoint(tmp_path / "first" / "model.pt")[0].named_parameters())
+
+    still = replace(config, learning_rate=0.0, seed=5, init_from=str(tmp_path / "first" / "model.pt"))
+    train(dataset, tmp_path / "warm", still, frames, progress=False)
+    warm, _ = load_checkpoint(tmp_path / "warm" / "model.pt")
+    for name, parameter in warm.named_parameters():
+        assert torch.equal(parameter, given[name]), name
+    fresh = replace(config, learning_rate=0.0, seed=5)  # the same run without it starts elsewhere
+    train(dataset, tmp_path / "cold", fresh, frames, progress=False)
+    cold, _ = load_checkpoint(tmp_path / "cold" / "model.pt")
+    assert any(not torch.equal(p, given[n]) for n, p in cold.named_parameters())
+
+    model_pt = tmp_path / "first" / "model.pt"
+    assert main(["--data", str(dataset), "--out", str(tmp_path / "bad"), "--model", "cpu",
+                 "--init-from", str(model_pt)]) == 2
+    error = capsys.readouterr().err
+    assert str(model_pt) in error and "field 'config'" in error
+    assert main(["--data", str(dataset), "--out", str(tmp_path / "bad2"), "--model", "tiny",
+                 "--init-from", str(tmp_path / "missing.pt")]) == 2
+    assert "missing.pt" in capsys.readouterr().err

@@ -23,6 +23,8 @@ canonical box, input size, height scale), the best validation epoch of the lates
 with ``weights_only=True``. ``metrics.json`` and ``loss.png`` are rewritten every epoch. With
 ``torchrun --nproc_per_node N -m medor_perception.train ...`` each process trains on every N-th
 batch, gradients averaged every step (gloo), as medor-train-dynamics does it; rank 0 writes.
+``--init-from MODEL_PT`` starts a new run from a trained model's weights instead of random ones
+(fine-tuning on data of changed physics); its config, category and canonical box must be this run's.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ from medor_perception.model import (
     expected_coordinates,
     flip_canonical,
     flipped_samples,
+    load_checkpoint,
     save_checkpoint,
 )
 from medor_perception.preprocess import HEIGHT_SCALE_M
@@ -71,6 +74,9 @@ class TrainConfig:
     validation_fraction: float = 0.1
     seed: int = 0
     workers: int = 1  # frame-making processes beside the training one
+    # a model.pt whose weights start the run (fine-tuning, e.g. on data of changed physics) instead of
+    # the random initialisation; "" = from scratch. Its config and normalisers must match this run's.
+    init_from: str = ""
 
 
 def load_trajectories(directory: str | Path, category: str) -> tuple[str, list[Trajectory]]:
@@ -230,6 +236,8 @@ def train(data: str | Path, out: str | Path, config: TrainConfig, frame_config: 
         baseline = torch.as_tensor(state["baseline"])
     else:
         baseline = mean_coordinate(train_frames)
+        if config.init_from:
+            warm_start(model, config.init_from, normalisers)
     epochs = (config.stage1_epochs, config.stage2_epochs)
     # resume at the first stage with fewer epochs than asked for (a finished run asked for more goes on)
     stage_index = next((i for i, stage in enumerate(STAGES) if sum(h["stage"] == stage for h in history) < epochs[i]),
@@ -290,6 +298,27 @@ def train(data: str | Path, out: str | Path, config: TrainConfig, frame_config: 
     return history
 
 
+def warm_start(model: PerceptionModel, path: str | Path, normalisers: dict) -> None:
+    """Copy the weights of the ``model.pt`` at ``path`` into ``model``; ValueError naming the file and
+    the field when its config, category or canonical box differ from this run's (its canonical
+    coordinates would mean something else)."""
+    loaded, extra = load_checkpoint(path)
+    if loaded.config != model.config:
+        raise ValueError(f"{path}: field 'config' is {loaded.config}, this run trains {model.config}")
+    try:
+        theirs = json.loads(extra["normalisers"])
+    except (KeyError, TypeError, ValueError) as error:
+        raise ValueError(f"{path}: field 'normalisers' is missing or invalid ({error})") from None
+    if theirs.get("category") != normalisers["category"]:
+        raise ValueError(f"{path}: field 'normalisers' is of category {theirs.get('category')!r}, "
+                         f"the data is {normalisers['category']!r}")
+    for key in ("box_low", "box_size"):
+        if not np.allclose(theirs.get(key, []), normalisers[key], atol=1e-5):
+            raise ValueError(f"{path}: field 'normalisers' has {key} {theirs.get(key)}, the data gives "
+                             f"{normalisers[key]}")
+    model.load_state_dict(loaded.state_dict())
+
+
 def _score(row: dict) -> float:
     """Lower is better: the coordinate error in stage 1, WNF error plus flow error (in m) in stage 2."""
     if row["stage"] == "canonicalization":
@@ -326,11 +355,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=defaults.seed)
     parser.add_argument("--workers", type=int, default=defaults.workers, help="frame-making processes")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per process")
+    parser.add_argument("--init-from", default=defaults.init_from,
+                        help="a model.pt to start from (fine-tuning) instead of random weights")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     config = TrainConfig(model=args.model, category=args.category, stage1_epochs=args.stage1_epochs,
                          stage2_epochs=args.stage2_epochs, batch_size=args.batch_size,
-                         learning_rate=args.learning_rate, seed=args.seed, workers=args.workers)
+                         learning_rate=args.learning_rate, seed=args.seed, workers=args.workers,
+                         init_from=args.init_from)
     try:
         train(args.data, args.out, config)
     except ValueError as error:
