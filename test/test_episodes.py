@@ -160,3 +160,21 @@ def test_an_initial_state_is_at_rest():
     world.settle(1.0)
     assert np.linalg.norm(world.positions() - positions, axis=1).mean() < 1e-3
     world.close()
+
+
+def test_test_states_made_by_two_processes_are_the_states_made_by_one():
+    """make_test_states_in_parallel (medor-eval's and medor-test-states' --workers): state i depends on
+    (spec, i) alone, so a pool of worker processes, each with its own world, makes the same states in
+    the same order as one world in this process."""
+    from medor_sim_bridge.episodes import make_test_states_in_parallel
+
+    spec = TestStateSpec("Skirt", "canonicalization", count=3, seed=4, resolution=0.03, params=QUICK)
+    config = WorldConfig.with_bending("mujoco", 1.0)
+    alone = make_test_states_in_parallel(config, CAMERA, spec, workers=1, primitive=FAST)
+    shared = make_test_states_in_parallel(config, CAMERA, spec, workers=2, primitive=FAST)
+    assert [s.garment_seed for s in shared] == [400_000, 400_001, 400_002]
+    for one, two in zip(alone, shared):
+        np.testing.assert_array_equal(one.positions, two.positions)
+        np.testing.assert_array_equal(one.goals, two.goals)
+        assert one.bending_stiffness == two.bending_stiffness == 1.0
+    assert not np.array_equal(alone[0].positions[:, :2], alone[1].positions[:, :2])

@@ -23,7 +23,7 @@ planner after ``--actions`` (or early at NI >= 0.95 with ``--early-stop``, the r
 rule; later columns repeat the last value). Each episode's line is appended to ``results.jsonl``
 (locked, fsynced) with the per-decision timings (perception, fine-tuning, sampling, rollouts,
 scoring, execution); a restart skips the episodes there. ``--workers N`` runs N graphs in parallel,
-each on its own ROS domain. Methods that need a perception model the category lacks are reported
+each on its own ROS domain, and makes the test states in N processes (the same states). Methods that need a perception model the category lacks are reported
 as missing. Outputs: ``results.jsonl``, ``table.md`` (the paper's layout, its numbers beside ours),
 ``ni_<category>.png``, ``episodes/<method>-<category>-<task>-<state>.png`` (depth strips).
 ``--smoke``: one Shirt flattening state, one action, Random and Oracle, XPBD and small settings.
@@ -141,17 +141,15 @@ def test_state_file(out: Path, category: str, task: str) -> Path:
 
 
 def make_test_states(out: Path, categories, tasks, count: int, seed: int, resolution: float,
-                     bending_stiffness: float = EvalSettings.bending_stiffness) -> None:
-    """Generate the missing test-state files (atomic; the same seed gives the same states). A file made
-    under another ``bending_stiffness`` is refused: its states would not be at rest in this simulator."""
-    from tqdm import tqdm
-
+                     bending_stiffness: float = EvalSettings.bending_stiffness, workers: int = 1) -> None:
+    """Generate the missing test-state files (atomic; the same seed gives the same states, with any
+    number of ``workers`` processes). A file made under another ``bending_stiffness`` is refused: its
+    states would not be at rest in this simulator."""
     from medor_core.camera import PinholeCamera
-    from medor_sim_bridge.episodes import (TestStateSpec, generate_test_state, load_test_states, physics_mismatch,
-                                           save_test_states)
-    from medor_sim_bridge.world import WorldConfig, make_world
+    from medor_sim_bridge.episodes import (TestStateSpec, load_test_states, make_test_states_in_parallel,
+                                           physics_mismatch, save_test_states)
+    from medor_sim_bridge.world import WorldConfig
 
-    world = None
     for category in categories:
         for task in tasks:
             path = test_state_file(out, category, task)
@@ -163,13 +161,11 @@ def make_test_states(out: Path, categories, tasks, count: int, seed: int, resolu
                 if len(saved) >= count:
                     continue
             path.parent.mkdir(parents=True, exist_ok=True)
-            world = world or make_world(WorldConfig.with_bending("mujoco", bending_stiffness))
             spec = TestStateSpec(category, task, count, seed, resolution)
-            states = [generate_test_state(world, PinholeCamera.top_down(), spec, i)
-                      for i in tqdm(range(count), desc=f"test states {category} {task}", unit="state")]
+            states = make_test_states_in_parallel(WorldConfig.with_bending("mujoco", bending_stiffness),
+                                                  PinholeCamera.top_down(), spec, workers,
+                                                  progress=f"test states {category} {task}")
             save_test_states(path, states)
-    if world is not None:
-        world.close()
 
 
 def missing_methods(methods, categories, tasks) -> dict[tuple, str]:
@@ -456,7 +452,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     parser.add_argument("--states", type=int, default=10, help="test states per category and task")
     parser.add_argument("--test-seed", type=int, default=TEST_SEED)
-    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--workers", type=int, default=1,
+                        help="graphs run in parallel, and processes making the test states")
     parser.add_argument("--actions", type=int, default=3)
     parser.add_argument("--early-stop", action="store_true", help=f"stop an episode at NI >= {EARLY_STOP_NI}")
     parser.add_argument("--candidates", type=int, help="candidates per decision (default 500), for every category: "
@@ -520,7 +517,7 @@ def main(argv: list[str] | None = None) -> int:
     begin = time.monotonic()
     try:
         make_test_states(args.out, args.categories, args.tasks, args.states, args.test_seed, args.resolution,
-                         args.bending_stiffness)
+                         args.bending_stiffness, args.workers)
     except ValueError as error:
         print(f"medor-eval: error: {error}", file=sys.stderr)
         return 2

@@ -42,7 +42,14 @@ from medor_core.corners import harris_corner_pixels
 from medor_core.metrics import projected_area
 from medor_core.raycast import render
 from medor_sim_bridge.garments import DEFAULT_RESOLUTION_M, Garment, make_garment
-from medor_sim_bridge.world import BENDING_STIFFNESS_OF_OLDER_FILES, ClothWorld, NothingToGrabError, PrimitiveParams
+from medor_sim_bridge.world import (
+    BENDING_STIFFNESS_OF_OLDER_FILES,
+    ClothWorld,
+    NothingToGrabError,
+    PrimitiveParams,
+    WorldConfig,
+    make_world,
+)
 
 
 class ClothOutOfViewError(RuntimeError):
@@ -262,6 +269,62 @@ def generate_test_states(world: ClothWorld, camera: PinholeCamera, spec: TestSta
     return [generate_test_state(world, camera, spec, index, primitive) for index in range(spec.count)]
 
 
+_worker_world: tuple[WorldConfig, ClothWorld] | None = None  # one world per pool process, reused
+
+
+def _test_state_in_worker(job: tuple) -> TestState:
+    """``generate_test_state`` in a pool process (module level, so that the pool can pickle it)."""
+    global _worker_world
+    world_config, camera, spec, primitive, index = job
+    if _worker_world is None or _worker_world[0] != world_config:
+        if _worker_world is not None:
+            _worker_world[1].close()
+        _worker_world = (world_config, make_world(world_config))
+    return generate_test_state(_worker_world[1], camera, spec, index, primitive)
+
+
+def make_test_states_in_parallel(world_config: WorldConfig, camera: PinholeCamera, spec: TestStateSpec,
+                                 workers: int = 1, primitive: PrimitiveParams = PrimitiveParams(),
+                                 progress: str | None = None) -> list[TestState]:
+    """The ``spec.count`` states of ``spec`` in index order, made by ``workers`` processes with a world
+    each. State ``i`` depends on ``(spec, i)`` alone, so any number of workers makes the same states;
+    under the bending springs a flattening state takes minutes to find (the C_0 / C_max filter), which
+    is why they are spread. ``progress``: a tqdm label, or None for no bar."""
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    import multiprocessing
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=spec.count, desc=progress, unit="state", disable=progress is None)
+    jobs = [(world_config, camera, spec, primitive, index) for index in range(spec.count)]
+    if workers <= 1 or spec.count <= 1:
+        world = make_world(world_config)
+        try:
+            states = []
+            for job in jobs:
+                states.append(generate_test_state(world, camera, spec, job[-1], primitive))
+                bar.update()
+            return states
+        finally:
+            world.close()
+            bar.close()
+    states: list[TestState | None] = [None] * spec.count
+    # spawn, not fork: the parent may hold ROS or torch threads
+    pool = ProcessPoolExecutor(min(workers, spec.count), mp_context=multiprocessing.get_context("spawn"))
+    try:
+        futures = {pool.submit(_test_state_in_worker, job): job[-1] for job in jobs}
+        for future in as_completed(futures):
+            states[futures[future]] = future.result()
+            bar.update()
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    finally:
+        bar.close()
+    pool.shutdown()
+    return states
+
+
 def save_test_states(path: str | Path, states: list[TestState]) -> None:
     """Write atomically to ``path`` (.npz)."""
     path = Path(path)
@@ -303,10 +366,8 @@ def main(argv: list[str] | None = None) -> int:
     """``medor-test-states``: generate a seeded test-state set once and save it for every method."""
     import argparse
 
-    from tqdm import tqdm
-
     from medor_core.types import CATEGORIES, TASKS
-    from medor_sim_bridge.world import DEFAULT_BENDING_STIFFNESS, WorldConfig, make_world
+    from medor_sim_bridge.world import DEFAULT_BENDING_STIFFNESS
 
     parser = argparse.ArgumentParser(description=main.__doc__.strip("`").split(": ", 1)[1])
     parser.add_argument("--category", required=True, choices=CATEGORIES)
@@ -318,11 +379,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--bending-stiffness", type=float, default=DEFAULT_BENDING_STIFFNESS,
                         help="MuJoCo bending springs, N/m (0 = none)")
     parser.add_argument("--out", required=True, help=".npz file (written atomically)")
+    parser.add_argument("--workers", type=int, default=1, help="processes making states (the same states)")
     args = parser.parse_args(argv)
-    world = make_world(WorldConfig.with_bending(args.backend, args.bending_stiffness))
-    camera = PinholeCamera.top_down()
     spec = TestStateSpec(args.category, args.task, args.count, args.seed, args.resolution)
-    states = [generate_test_state(world, camera, spec, index) for index in tqdm(range(args.count), unit="state")]
+    states = make_test_states_in_parallel(WorldConfig.with_bending(args.backend, args.bending_stiffness),
+                                          PinholeCamera.top_down(), spec, args.workers, progress="test states")
     save_test_states(args.out, states)
     ratios = [s.coverage_0 / s.coverage_max for s in states]
     print(f"medor-test-states: {len(states)} {args.category} {args.task} states in {args.out}, "
