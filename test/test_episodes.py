@@ -178,3 +178,15 @@ def test_test_states_made_by_two_processes_are_the_states_made_by_one():
         np.testing.assert_array_equal(one.goals, two.goals)
         assert one.bending_stiffness == two.bending_stiffness == 1.0
     assert not np.array_equal(alone[0].positions[:, :2], alone[1].positions[:, :2])
+
+
+def test_a_test_state_that_cannot_be_found_stops_every_worker_and_says_which():
+    import multiprocessing
+
+    from medor_sim_bridge.episodes import make_test_states_in_parallel
+
+    never = dataclasses.replace(QUICK, max_coverage_ratio=0.0, max_attempts=1)  # no C_0 / C_max is below 0
+    spec = TestStateSpec("Skirt", "flattening", count=3, seed=4, resolution=0.03, params=never)
+    with pytest.raises(RuntimeError, match=r"Skirt state \d: no initial state with C_0 / C_max < 0.0 in 1 attempts"):
+        make_test_states_in_parallel(WorldConfig(), CAMERA, spec, workers=2, primitive=FAST)
+    assert multiprocessing.active_children() == []

@@ -272,15 +272,15 @@ def generate_test_states(world: ClothWorld, camera: PinholeCamera, spec: TestSta
 _worker_world: tuple[WorldConfig, ClothWorld] | None = None  # one world per pool process, reused
 
 
-def _test_state_in_worker(job: tuple) -> TestState:
-    """``generate_test_state`` in a pool process (module level, so that the pool can pickle it)."""
+def _indexed_test_state_in_worker(job: tuple) -> tuple[int, TestState]:
+    """(index, ``generate_test_state``) in a pool process (module level, so that the pool can pickle it)."""
     global _worker_world
     world_config, camera, spec, primitive, index = job
     if _worker_world is None or _worker_world[0] != world_config:
         if _worker_world is not None:
             _worker_world[1].close()
         _worker_world = (world_config, make_world(world_config))
-    return generate_test_state(_worker_world[1], camera, spec, index, primitive)
+    return index, generate_test_state(_worker_world[1], camera, spec, index, primitive)
 
 
 def make_test_states_in_parallel(world_config: WorldConfig, camera: PinholeCamera, spec: TestStateSpec,
@@ -289,8 +289,8 @@ def make_test_states_in_parallel(world_config: WorldConfig, camera: PinholeCamer
     """The ``spec.count`` states of ``spec`` in index order, made by ``workers`` processes with a world
     each. State ``i`` depends on ``(spec, i)`` alone, so any number of workers makes the same states;
     under the bending springs a flattening state takes minutes to find (the C_0 / C_max filter), which
-    is why they are spread. ``progress``: a tqdm label, or None for no bar."""
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+    is why they are spread. A state that cannot be found raises its RuntimeError at once and stops the
+    other workers. ``progress``: a tqdm label, or None for no bar."""
     import multiprocessing
 
     from tqdm import tqdm
@@ -310,18 +310,19 @@ def make_test_states_in_parallel(world_config: WorldConfig, camera: PinholeCamer
             bar.close()
     states: list[TestState | None] = [None] * spec.count
     # spawn, not fork: the parent may hold ROS or torch threads
-    pool = ProcessPoolExecutor(min(workers, spec.count), mp_context=multiprocessing.get_context("spawn"))
+    pool = multiprocessing.get_context("spawn").Pool(min(workers, spec.count))
     try:
-        futures = {pool.submit(_test_state_in_worker, job): job[-1] for job in jobs}
-        for future in as_completed(futures):
-            states[futures[future]] = future.result()
+        for index, state in pool.imap_unordered(_indexed_test_state_in_worker, jobs):
+            states[index] = state
             bar.update()
     except BaseException:
-        pool.shutdown(wait=False, cancel_futures=True)
+        pool.terminate()  # each other state is minutes of work: stop them now rather than at exit
         raise
+    else:
+        pool.close()
     finally:
+        pool.join()
         bar.close()
-    pool.shutdown()
     return states
 
 
