@@ -60,6 +60,9 @@ PERCEPTION_STAGE2_EPOCHS ?= 45
 # Adam 1e-3, not the paper's 1e-4: within the hour of a 2-core CPU it reaches a lower validation error
 # (3-epoch probe on Shirt: coordinate error 0.322 at 1e-3, 0.338 at 1e-4, category mean 0.334)
 PERCEPTION_LEARNING_RATE ?= 1e-3
+# a model.pt to fine-tune instead of training from scratch (medor-train-perception --init-from), e.g. the
+# shipped model on data of changed physics; empty = from scratch
+PERCEPTION_INIT ?=
 PERCEPTION_DATA := data/perception/$(CATEGORY_LOWER)
 PERCEPTION_EVAL_DATA := data/perception-eval/$(CATEGORY_LOWER)
 PERCEPTION_RUN := runs/perception/$(CATEGORY_LOWER)
@@ -122,7 +125,7 @@ $(XPBD_RANKING_DIR)/shirt-outcomes.npz: $(XPBD_RANKING_DIR)/shirt-flattening.npz
 perception-model: setup
 	$(VENV)/bin/medor-collect --out $(PERCEPTION_DATA) --categories $(CATEGORY) --trajectories $(PERCEPTION_TRAJECTORIES) --workers 2 --seed 0
 	$(VENV)/bin/medor-collect --out $(PERCEPTION_EVAL_DATA) --categories $(CATEGORY) --trajectories $(PERCEPTION_EVAL_TRAJECTORIES) --workers 2 --seed 1
-	$(VENV)/bin/medor-train-perception --data $(PERCEPTION_DATA) --out $(PERCEPTION_RUN) --model cpu --stage1-epochs $(PERCEPTION_STAGE1_EPOCHS) --stage2-epochs $(PERCEPTION_STAGE2_EPOCHS) --learning-rate $(PERCEPTION_LEARNING_RATE) --seed 0 --workers 1 --threads 1
+	$(VENV)/bin/medor-train-perception --data $(PERCEPTION_DATA) --out $(PERCEPTION_RUN) --model cpu --stage1-epochs $(PERCEPTION_STAGE1_EPOCHS) --stage2-epochs $(PERCEPTION_STAGE2_EPOCHS) --learning-rate $(PERCEPTION_LEARNING_RATE) --seed 0 --workers 1 --threads 1 $(if $(PERCEPTION_INIT),--init-from $(PERCEPTION_INIT))
 	mkdir -p $(PERCEPTION_MODELS) && cp $(PERCEPTION_RUN)/model.pt $(PERCEPTION_MODELS)/perception_cpu_$(CATEGORY_LOWER).pt && cp $(PERCEPTION_RUN)/metrics.json $(PERCEPTION_MODELS)/perception_cpu_$(CATEGORY_LOWER)_metrics.json && cp $(PERCEPTION_RUN)/loss.png $(PERCEPTION_MODELS)/perception_cpu_$(CATEGORY_LOWER)_loss.png
 
 lock:
