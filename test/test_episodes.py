@@ -190,3 +190,21 @@ def test_a_test_state_that_cannot_be_found_stops_every_worker_and_says_which():
     with pytest.raises(RuntimeError, match=r"Skirt state \d: no initial state with C_0 / C_max < 0.0 in 1 attempts"):
         make_test_states_in_parallel(WorldConfig(), CAMERA, spec, workers=2, primitive=FAST)
     assert multiprocessing.active_children() == []
+
+
+def test_test_states_found_are_kept_and_taken_again_by_a_later_call(tmp_path):
+    """keep_dir (medor-eval's test_states/<file>.found/): a state found is saved at once, so a later
+    call (after another state could not be found) takes it instead of minutes of searching again."""
+    from medor_sim_bridge.episodes import make_test_states_in_parallel
+
+    spec = TestStateSpec("Skirt", "canonicalization", count=2, seed=4, resolution=0.03, params=QUICK)
+    made = make_test_states_in_parallel(WorldConfig(), CAMERA, spec, primitive=FAST, keep_dir=tmp_path)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["state-0.npz", "state-1.npz"]
+    never = dataclasses.replace(QUICK, max_coverage_ratio=0.0, max_attempts=1)  # searching again would fail
+    again = make_test_states_in_parallel(WorldConfig(), CAMERA, dataclasses.replace(spec, task="flattening",
+                                         params=never), workers=2, primitive=FAST, keep_dir=tmp_path)
+    for one, two in zip(made, again):
+        np.testing.assert_array_equal(one.positions, two.positions)
+    with pytest.raises(RuntimeError, match="Skirt state 0"):  # another seed is not taken from there
+        make_test_states_in_parallel(WorldConfig(), CAMERA, dataclasses.replace(spec, seed=5, task="flattening",
+                                     params=never), primitive=FAST, keep_dir=tmp_path)

@@ -166,3 +166,15 @@ def test_a_category_runs_its_own_model_and_candidates_and_a_bad_entry_is_refused
             medor_eval.main(["--out", str(tmp_path / "refused"), *argv])
         assert exited.value.code == 2 and says in capsys.readouterr().err, argv
     assert not (tmp_path / "refused").exists()
+
+
+def test_a_test_state_that_cannot_be_found_ends_the_run_with_what_to_do(tmp_path, monkeypatch, capsys):
+    from medor_bringup import eval as medor_eval
+
+    def cannot(*args, **kwargs):
+        raise RuntimeError("Skirt state 2: no initial state with C_0 / C_max < 0.7 in 20 attempts")
+
+    monkeypatch.setattr(medor_eval, "make_test_states", cannot)
+    assert medor_eval.main(["--out", str(tmp_path), "--categories", "Skirt", "--methods", "oracle"]) == 2
+    error = capsys.readouterr().err
+    assert "Skirt state 2: no initial state" in error and "fewer --states or another --test-seed" in error

@@ -41,6 +41,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -143,7 +144,8 @@ def test_state_file(out: Path, category: str, task: str) -> Path:
 def make_test_states(out: Path, categories, tasks, count: int, seed: int, resolution: float,
                      bending_stiffness: float = EvalSettings.bending_stiffness, workers: int = 1) -> None:
     """Generate the missing test-state files (atomic; the same seed gives the same states, with any
-    number of ``workers`` processes). A file made under another ``bending_stiffness`` is refused: its
+    number of ``workers`` processes; the states found are kept in ``<file>.found/`` until the file is
+    whole, so that a state that cannot be found costs only itself on the next run). A file made under another ``bending_stiffness`` is refused: its
     states would not be at rest in this simulator."""
     from medor_core.camera import PinholeCamera
     from medor_sim_bridge.episodes import (TestStateSpec, load_test_states, make_test_states_in_parallel,
@@ -162,10 +164,12 @@ def make_test_states(out: Path, categories, tasks, count: int, seed: int, resolu
                     continue
             path.parent.mkdir(parents=True, exist_ok=True)
             spec = TestStateSpec(category, task, count, seed, resolution)
+            kept = path.with_name(path.stem + ".found")  # the states found so far, kept through a failure
             states = make_test_states_in_parallel(WorldConfig.with_bending("mujoco", bending_stiffness),
                                                   PinholeCamera.top_down(), spec, workers,
-                                                  progress=f"test states {category} {task}")
+                                                  progress=f"test states {category} {task}", keep_dir=kept)
             save_test_states(path, states)
+            shutil.rmtree(kept, ignore_errors=True)
 
 
 def missing_methods(methods, categories, tasks) -> dict[tuple, str]:
@@ -520,6 +524,10 @@ def main(argv: list[str] | None = None) -> int:
                          args.bending_stiffness, args.workers)
     except ValueError as error:
         print(f"medor-eval: error: {error}", file=sys.stderr)
+        return 2
+    except RuntimeError as error:  # a test state that cannot be found
+        print(f"medor-eval: error: {error}; the states found are kept under {args.out / 'test_states'}: run again "
+              "with fewer --states or another --test-seed", file=sys.stderr)
         return 2
     missing = missing_methods(args.methods, args.categories, args.tasks)
     for (category, task, method), why in sorted(missing.items()):

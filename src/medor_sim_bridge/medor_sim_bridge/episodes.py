@@ -285,36 +285,55 @@ def _indexed_test_state_in_worker(job: tuple) -> tuple[int, TestState]:
 
 def make_test_states_in_parallel(world_config: WorldConfig, camera: PinholeCamera, spec: TestStateSpec,
                                  workers: int = 1, primitive: PrimitiveParams = PrimitiveParams(),
-                                 progress: str | None = None) -> list[TestState]:
+                                 progress: str | None = None, keep_dir: str | Path | None = None) -> list[TestState]:
     """The ``spec.count`` states of ``spec`` in index order, made by ``workers`` processes with a world
     each. State ``i`` depends on ``(spec, i)`` alone, so any number of workers makes the same states;
     under the bending springs a flattening state takes minutes to find (the C_0 / C_max filter), which
     is why they are spread. A state that cannot be found raises its RuntimeError at once and stops the
-    other workers. ``progress``: a tqdm label, or None for no bar."""
+    other workers. ``keep_dir``: each state found is saved there (``state-<i>.npz``) as soon as it is,
+    and a later call takes it from there instead of making it again (a state of another seed,
+    resolution or bending stiffness there is made again). ``progress``: a tqdm label, or None."""
     import multiprocessing
 
     from tqdm import tqdm
 
-    bar = tqdm(total=spec.count, desc=progress, unit="state", disable=progress is None)
-    jobs = [(world_config, camera, spec, primitive, index) for index in range(spec.count)]
-    if workers <= 1 or spec.count <= 1:
-        world = make_world(world_config)
+    states: list[TestState | None] = [None] * spec.count
+    kept = Path(keep_dir) if keep_dir is not None else None
+    if kept is not None:
+        kept.mkdir(parents=True, exist_ok=True)
+        for index in range(spec.count):
+            path = kept / f"state-{index}.npz"
+            if path.exists():
+                state = load_test_states(path)[0]
+                if (state.category, state.garment_seed, state.resolution, state.bending_stiffness) == \
+                        (spec.category, spec.seed * 100_000 + index, spec.resolution,
+                         float(world_config.mujoco.bending_stiffness)):
+                    states[index] = state
+
+    def found(index: int, state: TestState) -> None:
+        states[index] = state
+        if kept is not None:
+            save_test_states(kept / f"state-{index}.npz", [state])
+        bar.update()
+
+    bar = tqdm(total=spec.count, initial=sum(s is not None for s in states), desc=progress, unit="state",
+               disable=progress is None)
+    jobs = [(world_config, camera, spec, primitive, index) for index in range(spec.count) if states[index] is None]
+    if workers <= 1 or len(jobs) <= 1:
+        world = make_world(world_config) if jobs else None
         try:
-            states = []
             for job in jobs:
-                states.append(generate_test_state(world, camera, spec, job[-1], primitive))
-                bar.update()
+                found(job[-1], generate_test_state(world, camera, spec, job[-1], primitive))
             return states
         finally:
-            world.close()
+            if world is not None:
+                world.close()
             bar.close()
-    states: list[TestState | None] = [None] * spec.count
     # spawn, not fork: the parent may hold ROS or torch threads
-    pool = multiprocessing.get_context("spawn").Pool(min(workers, spec.count))
+    pool = multiprocessing.get_context("spawn").Pool(min(workers, len(jobs)))
     try:
         for index, state in pool.imap_unordered(_indexed_test_state_in_worker, jobs):
-            states[index] = state
-            bar.update()
+            found(index, state)
     except BaseException:
         pool.terminate()  # each other state is minutes of work: stop them now rather than at exit
         raise
