@@ -23,9 +23,10 @@ planner after ``--actions`` (or early at NI >= 0.95 with ``--early-stop``, the r
 rule; later columns repeat the last value). Each episode's line is appended to ``results.jsonl``
 (locked, fsynced) with the per-decision timings (perception, fine-tuning, sampling, rollouts,
 scoring, execution); a restart skips the episodes there. ``--workers N`` runs N graphs in parallel,
-each on its own ROS domain, and makes the test states in N processes (the same states). Methods that need a perception model the category lacks are reported
-as missing. Outputs: ``results.jsonl``, ``table.md`` (the paper's layout, its numbers beside ours),
-``ni_<category>.png``, ``episodes/<method>-<category>-<task>-<state>.png`` (depth strips).
+each on its own ROS domain, and makes the test states in N processes (the same states). Methods
+that need a perception model the category lacks are reported as missing. Outputs:
+``results.jsonl``, ``table.md`` (the paper's layout, its numbers beside ours), ``ni_<category>.png``,
+``episodes/<method>-<category>-<task>-<state>.png`` (depth strips).
 ``--smoke``: one Shirt flattening state, one action, Random and Oracle, XPBD and small settings.
 Without ``--model``, ``--candidates`` and ``--category-*`` the planner runs its shipped
 per-category table (planner.yaml's ``flattening_models``; shipped empty: XPBD and 500 candidates
@@ -145,8 +146,8 @@ def make_test_states(out: Path, categories, tasks, count: int, seed: int, resolu
                      bending_stiffness: float = EvalSettings.bending_stiffness, workers: int = 1) -> None:
     """Generate the missing test-state files (atomic; the same seed gives the same states, with any
     number of ``workers`` processes; the states found are kept in ``<file>.found/`` until the file is
-    whole, so that a state that cannot be found costs only itself on the next run). A file made under another ``bending_stiffness`` is refused: its
-    states would not be at rest in this simulator."""
+    whole, so that a state that cannot be found costs only itself on the next run). A file made under
+    another ``bending_stiffness`` is refused: its states would not be at rest in this simulator."""
     from medor_core.camera import PinholeCamera
     from medor_sim_bridge.episodes import (TestStateSpec, load_test_states, make_test_states_in_parallel,
                                            physics_mismatch, save_test_states)
