@@ -55,6 +55,7 @@ def test_the_smoke_run_writes_results_the_table_plots_and_strips(smoke):
     table = (out / "table.md").read_text()
     assert "| Shirt | Random |" in table and "| Shirt | Oracle (ground-truth mesh) |" in table
     assert "## Seconds" in table and "| Shirt | Random | 1 |" in table  # the speed report
+    assert {r["method"]: r["planned_with"] for r in rows} == {"oracle": "xpbd, 50, discs", "random": "random, 1"}, rows
     assert (out / "ni_shirt.png").stat().st_size > 5000
 
 
@@ -127,10 +128,12 @@ def test_the_speed_report_averages_episodes_and_decision_stages():
     from medor_bringup.evaluation import timing_markdown
 
     decision = {"perception_s": 1.0, "finetune_s": 0.5, "rollouts_s": 4.0, "scoring_s": 1.0, "execution_s": 2.0}
-    rows = [{"category": "Shirt", "method": "medor", "seconds": s, "timings": [decision] * 3} for s in (30.0, 50.0)]
+    rows = [{"category": "Shirt", "method": "medor", "seconds": s, "timings": [decision] * 3,
+             "planned_with": "mujoco, 40, area"} for s in (30.0, 50.0)]
     rows.append({"category": "Trousers", "method": "random", "seconds": 600.0, "timings": [dict(decision)]})
     report = timing_markdown(rows, categories_for_estimate=5)
-    assert "| Shirt | MEDOR | 2 | 40.0 | 1.00 | 0.50 | 4.00 | 1.00 | 2.00 |" in report
+    assert "| Shirt | MEDOR | 2 | 40.0 | 1.00 | 0.50 | 4.00 | 1.00 | 2.00 | mujoco, 40, area |" in report
+    assert "| Trousers | Random | 1 | 600.0 | 1.00 | 0.50 | 4.00 | 1.00 | 2.00 | - |" in report  # older results
     assert "- Shirt: 1 min of episodes" in report and "- Trousers: 10 min of episodes" in report
     assert "estimate for 5 categories with the same methods and states: 0.5 h" in report  # 5 x (80 + 600) / 2 s = 0.47 h
 
@@ -166,6 +169,26 @@ def test_a_category_runs_its_own_model_and_candidates_and_a_bad_entry_is_refused
             medor_eval.main(["--out", str(tmp_path / "refused"), *argv])
         assert exited.value.code == 2 and says in capsys.readouterr().err, argv
     assert not (tmp_path / "refused").exists()
+
+
+def test_the_results_name_what_planned_from_the_flags_or_the_shipped_table(tmp_path, monkeypatch):
+    from medor_bringup import eval as medor_eval
+
+    monkeypatch.setattr(medor_eval, "start_node", lambda name, params, log_dir: None)
+
+    def planned(category, method="oracle", task="flattening", **settings):
+        graph = medor_eval.Graph(tmp_path, category, task, method, medor_eval.EvalSettings(**settings), tmp_path)
+        graph.start_planner(seed=0)
+        return graph.planned_with
+
+    # the shipped table (planner.yaml): mujoco and area for the categories without perception
+    assert planned("Skirt") == "mujoco, 40, area" and planned("Dress") == "mujoco, 40, area"
+    assert planned("Shirt") == "xpbd, 500, discs" and planned("Skirt", task="canonicalization") == "xpbd, 500"
+    assert planned("Shirt", planner_params={"flattening_reward": "area"}) == "xpbd, 500, area"
+    assert planned("Skirt", method="random") == "random, 1" and planned("Skirt", method="ceiling") == \
+        "the simulator, 20, discs"
+    chosen = dict(category_models={"Skirt": "gnn"}, category_candidates={"Skirt": 300}, shipped_models=False)
+    assert planned("Skirt", **chosen) == "gnn, 300, discs" and planned("Trousers", **chosen) == "xpbd, 500, discs"
 
 
 def test_a_test_state_that_cannot_be_found_ends_the_run_with_what_to_do(tmp_path, monkeypatch, capsys):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -12,7 +14,7 @@ from medor_core.types import ClothMesh, RolloutResult
 from medor_dynamics.rollout import predict
 from medor_dynamics.xpbd import XpbdModel
 from medor_planner.planner import PlannerConfig, best_plan, canonical_goals, plan, score
-from medor_planner.rewards import batched_coverage
+from medor_planner.rewards import batched_coverage, batched_projected_area
 from medor_planner.sampler import SamplerConfig, sample_actions
 from test_xpbd import flat_sheet
 
@@ -157,7 +159,6 @@ def test_planning_with_xpbd_unfolds_a_folded_sheet_in_prediction():
 
 def test_the_area_reward_matches_the_metric_and_counts_only_the_workspace():
     from medor_core.metrics import projected_area
-    from medor_planner.rewards import batched_projected_area
 
     sheet = flat_sheet(9, 0.2)
     rng = np.random.default_rng(0)
@@ -179,10 +180,31 @@ def test_model_choices_parse_per_category_and_a_bad_entry_names_the_field_and_en
         "Shirt": ModelChoice("mujoco", 40), "Dress": ModelChoice("xpbd", 200)}
     for text, says in [("Sock=mujoco:40", "CATEGORY one of"), ("Shirt=physx:40", "model 'physx' is not one of"),
                        ("Shirt=mujoco", "candidates '' is not a number"), ("Shirt=mujoco:0", "in [1, 4096]"),
-                       ("Shirt=mujoco:40,Shirt=xpbd:500", "Shirt is named twice")]:
+                       ("Shirt=mujoco:40,Shirt=xpbd:500", "Shirt is named twice"),
+                       ("Shirt=mujoco:40:paint", "reward 'paint' is not one of discs, area"),
+                       ("Shirt=mujoco:40:", "reward '' is not one of")]:
         with pytest.raises(ValueError, match="flattening_models") as error:
             parse_model_choices(text, "flattening_models")
         assert says in str(error.value), (text, str(error.value))
+    assert parse_model_choices("Skirt=mujoco:40:area, Shirt=xpbd:500:discs", "flattening_models") == {
+        "Skirt": ModelChoice("mujoco", 40, "area"), "Shirt": ModelChoice("xpbd", 500, "discs")}
+    with pytest.raises(ValueError, match="canonicalization_models: entry 'Skirt=mujoco:40:area': .*flattening only"):
+        parse_model_choices("Skirt=mujoco:40:area", "canonicalization_models", rewards=False)
+
+
+def test_a_category_with_its_own_reward_is_scored_with_it_and_others_with_the_task_reward():
+    from medor_planner.planner import ModelChoice
+
+    config = PlannerConfig(flattening_reward="discs", category_models={"Skirt": ModelChoice("xpbd", 30, "area"),
+                                                                       "Dress": ModelChoice("xpbd", 30)})
+    sheet = flat_sheet(9, 0.16)
+    finals = np.stack([sheet.positions, folded(sheet)])
+    area = batched_projected_area(finals, sheet.faces, config.workspace_half_extent)
+    discs = batched_coverage(finals, config.coverage_radius, half_extent=config.workspace_half_extent)
+    assert not np.allclose(area, discs)
+    for category, expected in [("Skirt", area), ("Dress", discs), ("Shirt", discs)]:
+        mesh = dataclasses.replace(sheet, category=category)
+        np.testing.assert_allclose(score(finals, "flattening", mesh, config), expected, err_msg=category)
 
 
 def test_a_category_with_its_own_model_is_sampled_and_rolled_out_with_it_and_others_are_not():

@@ -242,14 +242,15 @@ def test_a_category_with_its_own_model_is_rolled_out_by_that_model_of_dynamics_n
     feeder.sheet = dataclasses.replace(feeder.sheet, category="Shirt")
     feeder.publish_mesh()
     dynamics = start_node("dynamics_node", {"extra_models": "mujoco"}, tmp_path)
-    planner = start_planner({"flattening_models": "Shirt=mujoco:3", "dry_run": True})
+    planner = start_planner({"flattening_models": "Shirt=mujoco:3:area", "dry_run": True})
     try:
         spin_until(feeder.executor, lambda: feeder.decisions or planner.poll() is not None, 120.0)
     finally:
         output = stop_process(planner)
         stop_nodes([dynamics])
     assert feeder.decisions and feeder.decisions[0].num_candidates == 3 + 1, output  # + the no-op
-    assert "Shirt: mujoco with 3" in output and "4 candidates rolled out with mujoco" in output, output
+    assert "Shirt: mujoco with 3 and the area reward" in output, output
+    assert "4 candidates rolled out with mujoco" in output and "(area reward)" in output, output
     assert "predicted 4 rollouts with mujoco" in dynamics.tail(), dynamics.tail()
 
 
@@ -257,6 +258,8 @@ def test_a_category_with_its_own_model_is_rolled_out_by_that_model_of_dynamics_n
     ("planner_node", "flattening_models:=Sock=mujoco:40", "parameter flattening_models: entry 'Sock=mujoco:40'"),
     ("planner_node", "flattening_models:=Shirt=mujoco", "parameter flattening_models: entry 'Shirt=mujoco': "
                                                         "candidates '' is not a number"),
+    ("planner_node", "flattening_models:=Shirt=mujoco:40:paint", "parameter flattening_models: entry "
+                                                                 "'Shirt=mujoco:40:paint': reward 'paint' is not one of"),
     ("dynamics_node", "extra_models:=physx", "parameter extra_models: 'physx' is not one of"),
 ])
 def test_a_bad_per_category_model_fails_at_start_up_naming_the_parameter_and_entry(node, override, words):

@@ -29,9 +29,9 @@ that need a perception model the category lacks are reported as missing. Outputs
 ``episodes/<method>-<category>-<task>-<state>.png`` (depth strips).
 ``--smoke``: one Shirt flattening state, one action, Random and Oracle, XPBD and small settings.
 Without ``--model``, ``--candidates`` and ``--category-*`` the planner runs its shipped
-per-category table (planner.yaml's ``flattening_models``; shipped empty: XPBD and 500 candidates
-for every category; ``--planner-param flattening_models:=Shirt=mujoco:40`` with ``--dynamics-param
-extra_models:=mujoco`` runs the Oracle's measured choice, docs/planning.md). ``--model`` and
+per-category table (planner.yaml's ``flattening_models``: shipped, ``mujoco`` with 40 candidates and
+the ``area`` reward for Dress, Skirt and Jumpsuit, XPBD with 500 and ``discs`` for Shirt and Trousers,
+docs/planning.md; the Seconds table's "planned with" names what each row ran). ``--model`` and
 ``--candidates`` instead hold for every category unless ``--category-model CATEGORY=MODEL`` and ``--category-candidates
 CATEGORY=N`` give one its own (each (category, task, method) has a graph of its own, so a
 category's dynamics_node runs its model). Random and the Ceiling take no per-category choice.
@@ -280,6 +280,7 @@ class Graph:
                 params["finetune_iterations"] = 0
             self.nodes.append(start_node("perception_node", params, log_dir))
         self.planner: NodeProcess | None = None
+        self.planned_with = ""
 
     @property
     def mesh_topic(self) -> str:
@@ -301,6 +302,7 @@ class Graph:
             params.update(num_candidates=1, include_noop=False)
         if self.method == "ceiling":
             params.update(num_candidates=settings.ceiling_candidates, rollouts_service=SIM_ROLLOUTS_SERVICE)
+        self.planned_with = planned_with(self.category, self.task, self.method, params, settings)
         self.planner = start_node("planner_node", params, self.log_dir)
 
     def stop_planner(self) -> None:
@@ -314,6 +316,31 @@ class Graph:
     def close(self) -> None:
         self.stop_planner()
         stop_nodes(self.nodes)
+
+
+def planned_with(category: str, task: str, method: str, planner_params: dict, settings: EvalSettings) -> str:
+    """What planner_node started with ``planner_params`` (over its installed planner.yaml) plans the
+    category with: "MODEL, CANDIDATES" and for flattening ", REWARD", e.g. "mujoco, 40, area"; the
+    results name it, since the shipped per-category table may choose."""
+    import yaml
+
+    from medor_core.paths import package_config
+    from medor_planner.planner import parse_model_choices
+
+    shipped = yaml.safe_load(package_config("medor_planner", "planner.yaml").read_text())["planner_node"][
+        "ros__parameters"]
+    values = {**shipped, **planner_params}
+    table = str(values.get(f"{task}_models") or "").strip('"')
+    choice = parse_model_choices(table, f"{task}_models", rewards=task == "flattening").get(category)
+    if method == "ceiling":
+        model = "the simulator"
+    elif method == "random":
+        model = "random"
+    else:
+        model = choice.model if choice else str(settings.dynamics_params.get("model", settings.model_for(category)))
+    candidates = choice.candidates if choice else int(values["num_candidates"])
+    reward = choice.reward if choice and choice.reward else str(values["flattening_reward"])
+    return f"{model}, {candidates}" + (f", {reward}" if task == "flattening" and method != "random" else "")
 
 
 def run_episode(watcher: Watcher, graph: Graph, episode: Episode, state, out: Path) -> EpisodeResult:
@@ -392,7 +419,8 @@ def run_episode(watcher: Watcher, graph: Graph, episode: Episode, state, out: Pa
                                                           f"{episode.task}, test state {episode.state}")
     return EpisodeResult(method=episode.method, category=episode.category, task=episode.task, state=episode.state,
                          metric=[float(m) for m in metrics], ni=[float(n) for n in nis], c_0=c_0, c_max=c_max, d_0=d_0,
-                         outcomes=outcomes, timings=timings, seconds=time.monotonic() - begin, early_stop=early)
+                         outcomes=outcomes, timings=timings, seconds=time.monotonic() - begin, early_stop=early,
+                         planned_with=graph.planned_with)
 
 
 def run_worker(out: Path, episodes: list[Episode], settings: EvalSettings, progress: bool = True) -> None:

@@ -193,14 +193,15 @@ STAGES = ("perception_s", "finetune_s", "rollouts_s", "scoring_s", "execution_s"
 
 def timing_markdown(rows: list[dict], categories_for_estimate: int = 5) -> str:
     """The speed report: per category and method, the episodes run, mean seconds per episode and per
-    decision stage; then the wall time of one worker per category (every method's episodes, both
+    decision stage, and what planned (dynamics model, candidates, reward); then the wall time of one worker per category (every method's episodes, both
     tasks, as many states as were run) and, from its mean, an estimate for ``categories_for_estimate``
     categories."""
     groups: dict[tuple, list[dict]] = {}
     for row in rows:
         groups.setdefault((row["category"], row["method"]), []).append(row)
     lines = ["| category | method | episodes | s / episode | " + " | ".join(
-        f"{stage[:-2]} s" for stage in STAGES) + " |", "|---|---|---|---|" + "---|" * len(STAGES)]
+        f"{stage[:-2]} s" for stage in STAGES) + " | planned with |", "|---|---|---|---|" + "---|" * len(STAGES)
+        + "---|"]
     per_category: dict[str, float] = {}
     for (category, method) in sorted(groups, key=lambda k: (k[0], METHODS.index(k[1]) if k[1] in METHODS else 99)):
         episodes = groups[(category, method)]
@@ -209,8 +210,10 @@ def timing_markdown(rows: list[dict], categories_for_estimate: int = 5) -> str:
         per_category[category] = per_category.get(category, 0.0) + float(np.nansum(seconds))
         stage_means = [float(np.mean([d.get(stage, 0.0) for d in decisions])) if decisions else math.nan
                        for stage in STAGES]
+        planned_with = "; ".join(sorted({r.get("planned_with") or "-" for r in episodes}))
         lines.append(f"| {category} | {METHOD_LABELS.get(method, method)} | {len(episodes)} | "
-                     f"{np.nanmean(seconds):.1f} | " + " | ".join(f"{v:.2f}" for v in stage_means) + " |")
+                     f"{np.nanmean(seconds):.1f} | " + " | ".join(f"{v:.2f}" for v in stage_means)
+                     + f" | {planned_with} |")
     if per_category:
         lines.append("")
         lines += [f"- {category}: {total / 60:.0f} min of episodes (one worker)" for category, total in
@@ -268,6 +271,7 @@ class EpisodeResult:
     timings: list[dict] = field(default_factory=list)  # per decision: seconds of each stage
     seconds: float = 0.0
     early_stop: bool = False
+    planned_with: str = ""  # the planner's dynamics model, candidates and reward, e.g. "mujoco, 40, area"
 
     def to_json(self) -> dict:
         return asdict(self)

@@ -3,8 +3,8 @@
 dynamics_node:
   ros__parameters:
     model: xpbd          # xpbd (no weights) | mujoco (simulated candidates, no weights; tens of them) | gnn
-    extra_models: ""     # also served to requests that name one (planner_node's flattening_models),
-                         # comma-separated: e.g. mujoco
+    extra_models: mujoco # also served to requests that name one (planner_node's flattening_models),
+                         # comma-separated; "": model only
     checkpoint: ""       # model.pt of medor-train-dynamics, for model gnn
     xpbd_params_file: xpbd_calibrated.yaml  # model xpbd: medor-calibrate-xpbd output (a path, or a file
                          # name of share/medor_dynamics/config); "": XpbdParams defaults

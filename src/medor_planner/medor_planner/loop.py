@@ -288,7 +288,9 @@ class PlannerLoop:
                                 f"{_xyz(plan.action.place)}, predicted reward {plan.reward:.4f} "
                                 f"(no-op {noop:.4f}), {decision.num_candidates} candidates rolled out "
                                 f"with {pending.model or 'the default model'} in {rollouts_s:.1f} s, "
-                                f"scoring {scoring_s:.1f} s")]
+                                f"scoring {scoring_s:.1f} s"
+                                + (f" ({self.config.planner.reward_for(pending.mesh.category)} reward)"
+                                   if self.config.planner.task == "flattening" else ""))]
         if self.config.dry_run:
             self.pending = None
             self.ready_after_ns = pending.mesh.stamp_ns + 1

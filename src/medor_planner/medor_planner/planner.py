@@ -6,7 +6,8 @@ service (planner_node) or the rollout engine in-process. Canonicalization goals 
 the mesh's rest (canonical) pose: rotated by each symmetry yaw, laid front up and pressed flat onto
 the table (the reference code drops them in the dynamics model at 10 g; pressing flat is the limit
 of that drop, without its cost). ``PlannerConfig.category_models`` gives a garment category its own
-dynamics model and candidate count (``parse_model_choices``: planner_node's ``flattening_models``).
+dynamics model and candidate count, and for flattening its reward (``parse_model_choices``:
+planner_node's ``flattening_models``).
 """
 
 from __future__ import annotations
@@ -40,33 +41,44 @@ GOAL_HEIGHT_M = 0.003  # pressed-flat goal vertices rest this high (half the clo
 
 @dataclass(frozen=True)
 class ModelChoice:
-    """The dynamics model (one of ``DYNAMICS_MODELS``) and the candidates per decision for a category."""
+    """The dynamics model (one of ``DYNAMICS_MODELS``) and the candidates per decision for a category, and
+    its flattening reward (one of ``FLATTENING_REWARDS``; "" = ``PlannerConfig.flattening_reward``)."""
 
     model: str
     candidates: int
+    reward: str = ""
 
 
-def parse_model_choices(text: str, field_name: str) -> dict[str, ModelChoice]:
-    """``"Shirt=mujoco:40, Dress=mujoco:40"`` (comma-separated ``CATEGORY=MODEL:CANDIDATES``; "" = none) as
-    {category: ModelChoice}. Raises ValueError naming ``field_name`` and the bad entry. (A string rather
-    than a string array: ROS 2 cannot type an empty array given in a parameters file.)"""
+def parse_model_choices(text: str, field_name: str, rewards: bool = True) -> dict[str, ModelChoice]:
+    """``"Skirt=mujoco:40:area, Shirt=xpbd:500"`` (comma-separated ``CATEGORY=MODEL:CANDIDATES[:REWARD]``;
+    "" = none) as {category: ModelChoice}. REWARD (one of ``FLATTENING_REWARDS``) is allowed only with
+    ``rewards`` (the flattening table: a model that ranks is planned with ``area``, one that does not
+    with ``discs``, docs/planning.md). Raises ValueError naming ``field_name`` and the bad entry. (A string
+    rather than a string array: ROS 2 cannot type an empty array given in a parameters file.)"""
+    form = "CATEGORY=MODEL:CANDIDATES" + ("[:REWARD]" if rewards else "")
     choices = {}
     for entry in (item.strip() for item in text.split(",")):
         if not entry:
             continue
         category, _, rest = entry.partition("=")
-        model, _, count = rest.partition(":")
-        category, model, count = category.strip(), model.strip(), count.strip()
+        model, _, rest = rest.partition(":")
+        count, has_reward, reward = rest.partition(":")
+        category, model, count, reward = category.strip(), model.strip(), count.strip(), reward.strip()
         if category not in CATEGORIES:
-            raise ValueError(f"{field_name}: entry {entry!r}: expected CATEGORY=MODEL:CANDIDATES, CATEGORY one of "
+            raise ValueError(f"{field_name}: entry {entry!r}: expected {form}, CATEGORY one of "
                              f"{', '.join(CATEGORIES)}")
         if model not in DYNAMICS_MODELS:
             raise ValueError(f"{field_name}: entry {entry!r}: model {model!r} is not one of {', '.join(DYNAMICS_MODELS)}")
         if not count.isdigit() or not 1 <= int(count) <= 4096:
             raise ValueError(f"{field_name}: entry {entry!r}: candidates {count!r} is not a number in [1, 4096]")
+        if has_reward and not rewards:
+            raise ValueError(f"{field_name}: entry {entry!r}: expected {form} (a reward is chosen for flattening only)")
+        if has_reward and reward not in FLATTENING_REWARDS:
+            raise ValueError(f"{field_name}: entry {entry!r}: reward {reward!r} is not one of "
+                             f"{', '.join(FLATTENING_REWARDS)}")
         if category in choices:
             raise ValueError(f"{field_name}: {category} is named twice")
-        choices[category] = ModelChoice(model, int(count))
+        choices[category] = ModelChoice(model, int(count), reward)
     return choices
 
 
@@ -79,8 +91,9 @@ class PlannerConfig:
     # flattening reward: "discs" (paper: each vertex a disc of coverage_radius) or "area" (the area the
     # predicted mesh's triangles cover, the evaluation's own metric)
     flattening_reward: str = "discs"
-    # category -> the dynamics model and candidate count its meshes are planned with; other categories
-    # get the dynamics service's default model and ``sampler.num_candidates``
+    # category -> the dynamics model, candidate count and flattening reward its meshes are planned with;
+    # other categories get the dynamics service's default model, ``sampler.num_candidates`` and
+    # ``flattening_reward``
     category_models: Mapping[str, ModelChoice] = field(default_factory=dict)
 
     def sampler_for(self, category: str) -> SamplerConfig:
@@ -91,6 +104,11 @@ class PlannerConfig:
         """The dynamics model to ask for ("" = the service's default)."""
         choice = self.category_models.get(category)
         return "" if choice is None else choice.model
+
+    def reward_for(self, category: str) -> str:
+        """The flattening reward of the category's meshes."""
+        choice = self.category_models.get(category)
+        return choice.reward if choice is not None and choice.reward else self.flattening_reward
 
 
 @dataclass(frozen=True, eq=False)
@@ -116,7 +134,7 @@ def canonical_goals(mesh: ClothMesh) -> np.ndarray:
 def score(final_positions: np.ndarray, task: str, mesh: ClothMesh, config: PlannerConfig) -> np.ndarray:
     """(K,) rewards of (K, N, 3) predicted final meshes."""
     if task == "flattening":
-        if config.flattening_reward == "area" and mesh.num_faces:
+        if config.reward_for(mesh.category) == "area" and mesh.num_faces:
             return batched_projected_area(final_positions, mesh.faces, config.workspace_half_extent)
         return batched_coverage(final_positions, config.coverage_radius, half_extent=config.workspace_half_extent)
     if task == "canonicalization":

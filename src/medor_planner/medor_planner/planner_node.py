@@ -76,11 +76,12 @@ PARAMETERS = [
     ParameterSpec("task", "flattening", "flattening or canonicalization", choices=TASKS),
     ParameterSpec("num_candidates", 500, "sampled actions per decision (paper: 500), plus a no-op", low=1, high=4096,
                   read_only=False),
-    ParameterSpec("flattening_models", "", "flattening: CATEGORY=MODEL:CANDIDATES entries, comma-separated (e.g. "
-                  "Shirt=mujoco:40): that category's meshes are rolled out with that dynamics model (dynamics_node's "
-                  "model or extra_models) and that many candidates; other categories: dynamics_node's model and "
-                  "num_candidates"),
-    ParameterSpec("canonicalization_models", "", "canonicalization: as flattening_models"),
+    ParameterSpec("flattening_models", "", "flattening: CATEGORY=MODEL:CANDIDATES[:REWARD] entries, comma-separated "
+                  "(e.g. Skirt=mujoco:40:area): that category's meshes are rolled out with that dynamics model "
+                  "(dynamics_node's model or extra_models) and that many candidates, and scored with that reward "
+                  "(default flattening_reward); other categories: dynamics_node's model, num_candidates and "
+                  "flattening_reward"),
+    ParameterSpec("canonicalization_models", "", "canonicalization: as flattening_models, without a reward"),
     ParameterSpec("seed", 0, "seed of the action sampler", low=0, high=2**32 - 1),
     ParameterSpec("flattening_reward", "discs", "flattening reward: discs (paper: a disc per vertex) or area (the "
                   "area of the predicted mesh's triangles, the evaluation's metric)", choices=FLATTENING_REWARDS),
@@ -164,6 +165,7 @@ class PlannerNode(Node):
         self.create_timer(TICK_PERIOD_S, self.on_tick, callback_group=group)
         self.add_post_set_parameters_callback(self.on_parameters_set)
         chosen = "".join(f", {category}: {choice.model} with {choice.candidates}"
+                         + (f" and the {choice.reward} reward" if choice.reward else "")
                          for category, choice in category_models.items())
         self.get_logger().info(f"planning {values['task']} on {values['mesh_topic']} with "
                                f"{values['num_candidates']} candidates{chosen}"
@@ -174,7 +176,7 @@ class PlannerNode(Node):
         """{category: ModelChoice} of the task's ``<task>_models``; ParameterError naming a bad entry."""
         name = f"{values['task']}_models"
         try:
-            return parse_model_choices(values[name], name)
+            return parse_model_choices(values[name], name, rewards=values["task"] == "flattening")
         except ValueError as error:
             raise ParameterError(f"parameter {error}") from None
 
