@@ -15,8 +15,8 @@ from medor_sim_bridge.episodes import (
     ClothOutOfViewError,
     EpisodeParams,
     TestStateSpec,
-    generate_test_states,
     load_test_states,
+    make_test_states_in_parallel,
     random_initial_state,
     random_pick,
     save_test_states,
@@ -70,9 +70,8 @@ def test_initial_state_is_deterministic_per_seed():
 
 def test_test_states_are_reproducible_and_round_trip_through_a_file(tmp_path):
     spec = TestStateSpec("Trousers", "canonicalization", count=1, seed=3, resolution=0.03, params=QUICK)
-    world = make_world(WorldConfig())
-    first = generate_test_states(world, CAMERA, spec, FAST)
-    second = generate_test_states(world, CAMERA, spec, FAST)
+    first = make_test_states_in_parallel(WorldConfig(), CAMERA, spec, primitive=FAST)
+    second = make_test_states_in_parallel(WorldConfig(), CAMERA, spec, primitive=FAST)
     np.testing.assert_array_equal(first[0].positions, second[0].positions)
     state = first[0]
     assert state.goals.shape == (2, state.positions.shape[0], 3)  # Trousers: symmetry order 2
@@ -89,10 +88,11 @@ def test_a_test_state_records_its_bending_springs_and_a_simulator_with_others_re
     from medor_sim_bridge.sim_session import SimConfig, SimSession
 
     spec = TestStateSpec("Sheet", "canonicalization", count=1, seed=5, resolution=0.03, params=QUICK)
-    world = make_world(WorldConfig.with_bending("mujoco", 1.5))
-    states = generate_test_states(world, CAMERA, spec, FAST)
-    world.close()
-    assert states[0].bending_stiffness == 1.5
+    world_config = WorldConfig.with_bending("mujoco", 1.5)
+    states = make_test_states_in_parallel(world_config, CAMERA, spec, primitive=FAST)
+    assert states[0].bending_stiffness == 1.5 == world_config.bending_stiffness
+    assert WorldConfig.with_bending("pybullet", 1.5).bending_stiffness == make_world(
+        WorldConfig(backend="pybullet")).bending_stiffness == 0.0  # pybullet has no springs: states record 0
     path = tmp_path / "bent.npz"
     save_test_states(path, states)
     assert load_test_states(path)[0].bending_stiffness == 1.5
@@ -137,7 +137,7 @@ def test_flattening_states_that_are_too_flat_are_refused():
     spec = TestStateSpec("Skirt", "flattening", count=1, resolution=0.03,
                          params=EpisodeParams(**{**QUICK.__dict__, "max_coverage_ratio": 0.01, "max_attempts": 1}))
     with pytest.raises(RuntimeError, match="C_0 / C_max < 0.01"):
-        generate_test_states(make_world(WorldConfig()), CAMERA, spec, FAST)
+        make_test_states_in_parallel(WorldConfig(), CAMERA, spec, primitive=FAST)
 
 
 def test_test_state_cli_saves_a_loadable_set(tmp_path, capsys):

@@ -237,11 +237,15 @@ class TestStateSpec:
     resolution: float = DEFAULT_RESOLUTION_M
     params: EpisodeParams = field(default_factory=EpisodeParams)
 
+    def garment_seed(self, index: int) -> int:
+        """The garment seed of state ``index``."""
+        return self.seed * 100_000 + index
+
 
 def generate_test_state(world: ClothWorld, camera: PinholeCamera, spec: TestStateSpec, index: int,
                         primitive: PrimitiveParams = PrimitiveParams()) -> TestState:
-    """Test state ``index`` of ``spec``: garment seed ``spec.seed * 100_000 + index``, deterministic."""
-    garment_seed = spec.seed * 100_000 + index
+    """Test state ``index`` of ``spec`` (garment ``spec.garment_seed(index)``), deterministic."""
+    garment_seed = spec.garment_seed(index)
     garment = make_garment(spec.category, garment_seed, spec.resolution)
     world.load(garment)
     goals = goal_set(world, garment, spec.params)
@@ -261,12 +265,6 @@ def generate_test_state(world: ClothWorld, camera: PinholeCamera, spec: TestStat
                              float(coverage_0), float(coverage_max), goals, float(world.bending_stiffness))
     raise RuntimeError(f"{spec.category} state {index}: no initial state with C_0 / C_max < "
                        f"{spec.params.max_coverage_ratio} in {spec.params.max_attempts} attempts")
-
-
-def generate_test_states(world: ClothWorld, camera: PinholeCamera, spec: TestStateSpec,
-                         primitive: PrimitiveParams = PrimitiveParams()) -> list[TestState]:
-    """The ``spec.count`` states of ``spec`` (see ``generate_test_state``)."""
-    return [generate_test_state(world, camera, spec, index, primitive) for index in range(spec.count)]
 
 
 _worker_world: tuple[WorldConfig, ClothWorld] | None = None  # one world per pool process, reused
@@ -306,8 +304,7 @@ def make_test_states_in_parallel(world_config: WorldConfig, camera: PinholeCamer
             if path.exists():
                 state = load_test_states(path)[0]
                 if (state.category, state.garment_seed, state.resolution, state.bending_stiffness) == \
-                        (spec.category, spec.seed * 100_000 + index, spec.resolution,
-                         float(world_config.mujoco.bending_stiffness)):
+                        (spec.category, spec.garment_seed(index), spec.resolution, world_config.bending_stiffness):
                     states[index] = state
 
     def found(index: int, state: TestState) -> None:

@@ -172,6 +172,12 @@ class WorldConfig:
         (the pybullet backend has its own bending and ignores it)."""
         return cls(backend=backend, mujoco=MujocoParams(bending_stiffness=float(bending_stiffness)))
 
+    @property
+    def bending_stiffness(self) -> float:
+        """The ``bending_stiffness`` of the world made from this config (``ClothWorld.bending_stiffness``:
+        MuJoCo's springs, 0 for pybullet), without making it."""
+        return float(self.mujoco.bending_stiffness) if self.backend == "mujoco" else ClothWorld.bending_stiffness
+
 
 def make_world(config: WorldConfig = WorldConfig()) -> ClothWorld:
     if config.backend == "mujoco":
