@@ -15,8 +15,8 @@ a PNG strip of the depth frames with each chosen action (and, with perception, t
 planning mesh of each frame below it) and ``summary.json``, then stops every process. A node that dies, or a step that times out, stops the graph with its output shown.
 
 The planner plans with the shipped configuration (planner.yaml, dynamics.yaml: per category its
-dynamics model and candidates, ``flattening_models``); ``--model`` or ``--candidates`` give every
-category that model and count instead.
+dynamics model, candidates and flattening reward, ``flattening_models``); ``--model`` or
+``--candidates`` give every category that model and count instead.
 
 Usage: ``medor-graph [--category Shirt] [--seed 5] [--actions 3] [--candidates 500] [--model xpbd]``
 """
