@@ -208,3 +208,29 @@ def test_test_states_found_are_kept_and_taken_again_by_a_later_call(tmp_path):
     with pytest.raises(RuntimeError, match="Skirt state 0"):  # another seed is not taken from there
         make_test_states_in_parallel(WorldConfig(), CAMERA, dataclasses.replace(spec, seed=5, task="flattening",
                                      params=never), primitive=FAST, keep_dir=tmp_path)
+
+
+def test_test_state_cli_keeps_the_states_found_when_one_cannot_be_and_reuses_them(tmp_path, monkeypatch, capsys):
+    from medor_sim_bridge import episodes
+
+    made = []
+    real = episodes.generate_test_state
+
+    def second_cannot_be_found(world, camera, spec, index, primitive):
+        made.append(index)
+        if index == 1:
+            raise RuntimeError("Shirt state 1: no initial state with C_0 / C_max < 0.7 in 20 attempts")
+        return real(world, camera, spec, index, primitive)
+
+    monkeypatch.setattr(episodes, "generate_test_state", second_cannot_be_found)
+    out = tmp_path / "shirt.npz"
+    argv = ["--category", "Shirt", "--task", "canonicalization", "--count", "2", "--resolution", "0.035",
+            "--out", str(out)]
+    assert episodes.main(argv) == 2
+    error = capsys.readouterr().err
+    assert "Shirt state 1: no initial state" in error and "smaller --count or another --seed" in error, error
+    assert "Traceback" not in error and not out.exists() and (tmp_path / "shirt.found" / "state-0.npz").exists()
+    monkeypatch.setattr(episodes, "generate_test_state", lambda *args: (made.append(args[3]), real(*args))[1])
+    assert episodes.main(argv) == 0
+    assert made == [0, 1, 1] and len(load_test_states(out)) == 2  # state 0 was kept, not made again
+    assert not (tmp_path / "shirt.found").exists()

@@ -382,6 +382,8 @@ def load_test_states(path: str | Path) -> list[TestState]:
 def main(argv: list[str] | None = None) -> int:
     """``medor-test-states``: generate a seeded test-state set once and save it for every method."""
     import argparse
+    import shutil
+    import sys
 
     from medor_core.types import CATEGORIES, TASKS
     from medor_sim_bridge.world import DEFAULT_BENDING_STIFFNESS
@@ -399,9 +401,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=1, help="processes making states (the same states)")
     args = parser.parse_args(argv)
     spec = TestStateSpec(args.category, args.task, args.count, args.seed, args.resolution)
-    states = make_test_states_in_parallel(WorldConfig.with_bending(args.backend, args.bending_stiffness),
-                                          PinholeCamera.top_down(), spec, args.workers, progress="test states")
-    save_test_states(args.out, states)
+    out = Path(args.out)
+    kept = out.with_name(out.stem + ".found")  # the states found so far, kept through a failure (as medor-eval)
+    try:
+        states = make_test_states_in_parallel(WorldConfig.with_bending(args.backend, args.bending_stiffness),
+                                              PinholeCamera.top_down(), spec, args.workers, progress="test states",
+                                              keep_dir=kept)
+    except RuntimeError as error:  # a state that cannot be found
+        print(f"medor-test-states: error: {error}; the states found are kept in {kept}: run again with a smaller "
+              "--count or another --seed", file=sys.stderr)
+        return 2
+    save_test_states(out, states)
+    shutil.rmtree(kept, ignore_errors=True)
     ratios = [s.coverage_0 / s.coverage_max for s in states]
     print(f"medor-test-states: {len(states)} {args.category} {args.task} states in {args.out}, "
           f"C_0 / C_max {np.mean(ratios):.2f} +- {np.std(ratios):.2f}")
