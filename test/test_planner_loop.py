@@ -81,6 +81,43 @@ def test_rollouts_lead_to_a_published_decision_and_a_goal_with_the_best_candidat
     assert of(commands, L.PublishPlan) and loop.phase == L.Phase.WAITING_FOR_GOAL_RESPONSE
 
 
+def noop_wins(request: L.RequestRollouts) -> L.RolloutsDone:
+    """Rollouts where every candidate crumples the mesh into a point and the no-op keeps it."""
+    done = answer(request)
+    finals = done.result.final_positions.copy()
+    finals[BEST] = finals[0]
+    return L.RolloutsDone(done.request_id, RolloutResult(finals))
+
+
+def test_a_winning_noop_is_sampled_again_up_to_noop_resamples_times_then_sent():
+    loop, clock = make_loop(noop_resamples=2)
+    first = start(loop)
+    clock.now += 2.0
+    commands = loop.handle(noop_wins(first))
+    [second] = of(commands, L.RequestRollouts)
+    assert not of(commands, L.SendGoal) and not of(commands, L.PublishDecision)
+    assert "the no-op is predicted best" in of(commands, L.Log)[0].text and "(1 of 2)" in of(commands, L.Log)[0].text
+    assert second.request_id != first.request_id and second.request.mesh is first.request.mesh
+    assert not np.array_equal(second.request.picks, first.request.picks)  # new candidates on the same mesh
+    assert loop.handle(answer(first)) == []  # the earlier set's answer, again: ignored
+    clock.now += 3.0
+    [third] = of(loop.handle(noop_wins(second)), L.RequestRollouts)
+    clock.now += 4.0
+    commands = loop.handle(noop_wins(third))  # the third no-op is sent
+    [decision] = [c.decision for c in of(commands, L.PublishDecision)]
+    [goal] = of(commands, L.SendGoal)
+    np.testing.assert_array_equal(goal.action.pick, goal.action.place)  # the no-op
+    assert decision.rollouts_s == pytest.approx(9.0)  # the three sets' rollouts
+    assert "after 2 resample(s) of a winning no-op" in of(commands, L.Log)[0].text
+
+    loop, _ = make_loop(noop_resamples=2)  # a candidate that beats the no-op on a resample is sent
+    [second] = of(loop.handle(noop_wins(start(loop))), L.RequestRollouts)
+    [goal] = of(loop.handle(answer(second)), L.SendGoal)
+    np.testing.assert_array_equal(goal.action.pick, second.request.picks[BEST])
+    loop, _ = make_loop()  # the paper's planner: the no-op is sent at once
+    assert of(loop.handle(noop_wins(start(loop))), L.SendGoal)
+
+
 def test_after_a_goal_the_loop_plans_on_the_frame_its_result_names_and_not_before():
     loop, _ = make_loop()
     request = start(loop)

@@ -193,9 +193,9 @@ STAGES = ("perception_s", "finetune_s", "rollouts_s", "scoring_s", "execution_s"
 
 def timing_markdown(rows: list[dict], categories_for_estimate: int = 5) -> str:
     """The speed report: per category and method, the episodes run, mean seconds per episode and per
-    decision stage, and what planned (dynamics model, candidates, reward); then the wall time of one worker per category (every method's episodes, both
-    tasks, as many states as were run) and, from its mean, an estimate for ``categories_for_estimate``
-    categories."""
+    decision stage, and what planned (dynamics model, candidates, reward); then the wall time of one
+    worker per category (every method's episodes, both tasks, as many states as were run) and, from
+    its mean, an estimate for ``categories_for_estimate`` categories."""
     groups: dict[tuple, list[dict]] = {}
     for row in rows:
         groups.setdefault((row["category"], row["method"]), []).append(row)

@@ -16,6 +16,7 @@ planner_node:
     canonicalization_models: ""
     seed: 0
     include_noop: true           # the paper adds a no-op; the Random baseline does not
+    noop_resamples: 0            # no-op predicted best: sample new candidates this many times first
     pick_strategy: corners       # corners (Harris corners of the silhouette, as the data) | bbox (reference code)
     max_place_distance: 0.2      # m: places U[0.05, this] from their picks (paper; 0.3: docs/planning.md)
     rollouts_service: /medor/predict_rollouts   # /sim/predict_rollouts: the simulator itself (a ceiling)

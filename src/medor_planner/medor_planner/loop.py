@@ -10,8 +10,9 @@ scoring happen inside ``handle``.
 One decision: on the newest valid mesh (stamp at or after ``ready_after``: the first frame the
 last goal's result named), with a camera and both peers available, sample K candidates + a no-op
 and request their rollouts (K and the dynamics model asked for: the mesh category's
-``PlannerConfig.category_models`` entry, else ``num_candidates`` and the service's default); score the answer, publish the decision and send the best as a goal;
-when the goal ends, publish how and plan again on a frame taken after it. A dry run publishes
+``PlannerConfig.category_models`` entry, else ``num_candidates`` and the service's default); score the
+answer, publish the decision and send the best as a goal (when the no-op is predicted best, first
+sample and roll out new candidates on the same mesh, up to ``noop_resamples`` times); when the goal ends, publish how and plan again on a frame taken after it. A dry run publishes
 the decision and sends nothing, then waits for a newer mesh (replaying a bag). What goes wrong is
 logged and planned around, never fatal: a mesh or an answer that is malformed or beyond the
 limits is dropped; rollouts that fail, time out (``rollouts_timeout_s``) or whose server vanishes
@@ -74,6 +75,9 @@ class LoopConfig:
     max_actions: int = 0  # finished goals (or dry-run decisions) before DONE; 0 = never
     dry_run: bool = False
     method: str = "medor"
+    # when the no-op is predicted best, sample and roll out new candidates on the same mesh up to this
+    # many times before sending the no-op (0: send it at once, the paper)
+    noop_resamples: int = 0
 
 
 # --- events ----------------------------------------------------------------------------------------
@@ -180,6 +184,8 @@ class _Pending:
     sampling_s: float
     requested_at: float
     model: str = ""  # the dynamics model asked for, "" = the service's default
+    resamples: int = 0  # candidate sets sampled again because the no-op was predicted best
+    earlier_rollouts_s: float = 0.0  # the rollouts of those earlier sets
     decision: PlannerDecision | None = None
     sent_at: float = 0.0
     heard_at: float = 0.0
@@ -267,7 +273,7 @@ class PlannerLoop:
         pending = self.pending
         if self.phase != Phase.WAITING_FOR_ROLLOUTS or pending is None or event.request_id != pending.request_id:
             return []  # an answer we gave up on
-        rollouts_s = self.clock() - pending.requested_at
+        rollouts_s = pending.earlier_rollouts_s + self.clock() - pending.requested_at
         problem = event.error or self._result_problem(event.result, pending)
         if problem:
             return self._give_up(f"rollouts failed: {problem}")
@@ -277,6 +283,12 @@ class PlannerLoop:
         except InvalidDataError as error:  # e.g. canonicalization on a mesh without rest pose
             return self._give_up(f"cannot score the rollouts: {error}")
         scoring_s = self.clock() - begin
+        noop_won = pending.candidates.has_noop and int(np.argmax(plan.rewards)) == len(plan.rewards) - 1
+        if noop_won and pending.resamples < self.config.noop_resamples:
+            return [Log("info", f"decision {self.decisions}: the no-op is predicted best ({plan.reward:.4f}); "
+                                f"sampling new candidates ({pending.resamples + 1} of {self.config.noop_resamples})"),
+                    self._request_rollouts(pending.mesh, resamples=pending.resamples + 1,
+                                           earlier_rollouts_s=rollouts_s, earlier_sampling_s=pending.sampling_s)]
         noop = float(plan.rewards[-1]) if pending.candidates.has_noop else math.nan
         decision = PlannerDecision(index=self.decisions, action=plan.action, noop_reward=noop,
                                    num_candidates=len(pending.candidates.picks), mesh_source=pending.mesh.source,
@@ -289,6 +301,8 @@ class PlannerLoop:
                                 f"(no-op {noop:.4f}), {decision.num_candidates} candidates rolled out "
                                 f"with {pending.model or 'the default model'} in {rollouts_s:.1f} s, "
                                 f"scoring {scoring_s:.1f} s"
+                                + (f", after {pending.resamples} resample(s) of a winning no-op" if pending.resamples
+                                   else "")
                                 + (f" ({self.config.planner.reward_for(pending.mesh.category)} reward)"
                                    if self.config.planner.task == "flattening" else ""))]
         if self.config.dry_run:
@@ -409,17 +423,23 @@ class PlannerLoop:
                 return [Log("info", f"waiting for {waiting}")]
             return []
         self._waiting_said = ""
+        return [self._request_rollouts(self.mesh)]
+
+    def _request_rollouts(self, mesh: ClothMesh, resamples: int = 0, earlier_rollouts_s: float = 0.0,
+                          earlier_sampling_s: float = 0.0) -> RequestRollouts:
+        """Sample candidates on ``mesh`` and ask for their rollouts (the decision's first set, or a
+        resample after the no-op was predicted best)."""
         begin = self.clock()
-        mesh = self.mesh
         planner = self.config.planner
         candidates = sample_actions(mesh, self.camera, self.rng, planner.sampler_for(mesh.category))
         request_id = self._next_request
         self._next_request += 1
         model = planner.model_for(mesh.category)
-        self.pending = _Pending(request_id, mesh, candidates, sampling_s=self.clock() - begin, requested_at=self.clock(),
-                                model=model)
+        self.pending = _Pending(request_id, mesh, candidates, sampling_s=earlier_sampling_s + self.clock() - begin,
+                                requested_at=self.clock(), model=model, resamples=resamples,
+                                earlier_rollouts_s=earlier_rollouts_s)
         self.phase = Phase.WAITING_FOR_ROLLOUTS
-        return [RequestRollouts(request_id, rollout_request(mesh, candidates, model))]
+        return RequestRollouts(request_id, rollout_request(mesh, candidates, model))
 
     def _waiting_for(self) -> str:
         if self.camera is None:

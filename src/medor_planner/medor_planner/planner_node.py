@@ -87,6 +87,8 @@ PARAMETERS = [
                   "area of the predicted mesh's triangles, the evaluation's metric)", choices=FLATTENING_REWARDS),
     ParameterSpec("coverage_radius", COVERAGE_RADIUS_M, "discs reward: radius of each vertex's disc, m (paper: "
                   "0.01)", low=0.001, high=0.05),
+    ParameterSpec("noop_resamples", 0, "when the no-op is predicted best, sample new candidates on the same mesh "
+                  "up to this many times before sending it (0: at once, the paper)", low=0, high=10, read_only=False),
     ParameterSpec("include_noop", True, "add the no-op to the candidates (the paper does; Random does not)"),
     ParameterSpec("pick_strategy", SamplerConfig.pick_strategy, "picks: corners (Harris corners of the mesh's "
                   "silhouette 90% of the time, as the data collection) or bbox (reference code: uniform in the "
@@ -191,7 +193,8 @@ class PlannerNode(Node):
         limits = MeshLimits(max_vertices=values["max_vertices"], max_abs_coordinate=values["max_abs_coordinate"])
         return LoopConfig(planner=planner, limits=limits, rollouts_timeout_s=values["rollouts_timeout_s"],
                           goal_timeout_s=values["goal_timeout_s"], retry_delay_s=values["retry_delay_s"],
-                          max_actions=values["max_actions"], dry_run=values["dry_run"], method=values["method"])
+                          max_actions=values["max_actions"], dry_run=values["dry_run"], method=values["method"],
+                          noop_resamples=values["noop_resamples"])
 
     # -- the worker runs the loop ----------------------------------------------------------------
     def post(self, event) -> None:
