@@ -234,3 +234,24 @@ def test_test_state_cli_keeps_the_states_found_when_one_cannot_be_and_reuses_the
     assert episodes.main(argv) == 0
     assert made == [0, 1, 1] and len(load_test_states(out)) == 2  # state 0 was kept, not made again
     assert not (tmp_path / "shirt.found").exists()
+
+
+def test_an_attempt_in_which_the_simulator_diverges_is_followed_by_the_next_in_a_fresh_world(monkeypatch):
+    from medor_sim_bridge import episodes
+    from medor_sim_bridge.world import MujocoClothWorld, SimulationDivergedError
+
+    attempts, loads = [], []
+    real_attempt, real_load = episodes.random_initial_state, MujocoClothWorld.load
+
+    def diverges_first(world, *args, **kwargs):
+        attempts.append(len(loads))
+        if len(attempts) == 1:
+            raise SimulationDivergedError("mujoco: vertex -0.022 m below the table")
+        return real_attempt(world, *args, **kwargs)
+
+    monkeypatch.setattr(episodes, "random_initial_state", diverges_first)
+    monkeypatch.setattr(MujocoClothWorld, "load", lambda world, garment: (loads.append(1),
+                                                                                   real_load(world, garment))[1])
+    spec = TestStateSpec("Shirt", "canonicalization", count=1, seed=3, resolution=0.035, params=QUICK)
+    [state] = make_test_states_in_parallel(WorldConfig(), CAMERA, spec, primitive=FAST)
+    assert attempts == [1, 2] and state.coverage_0 > 0  # the second attempt ran after the garment was loaded again

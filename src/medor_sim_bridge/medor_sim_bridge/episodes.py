@@ -47,6 +47,7 @@ from medor_sim_bridge.world import (
     ClothWorld,
     NothingToGrabError,
     PrimitiveParams,
+    SimulationDivergedError,
     WorldConfig,
     make_world,
 )
@@ -259,6 +260,9 @@ def generate_test_state(world: ClothWorld, camera: PinholeCamera, spec: TestStat
             positions = random_initial_state(world, garment, camera, rng, params, primitive, goals[0])
         except ClothOutOfViewError:
             continue  # a random pull took the garment out of view: the next attempt
+        except SimulationDivergedError:  # the simulator blew up in this attempt: the next, in a fresh world
+            world.load(garment)
+            continue
         coverage_0 = projected_area(positions, garment.faces)
         if spec.task != "flattening" or coverage_0 < spec.params.max_coverage_ratio * coverage_max:
             return TestState(spec.category, garment_seed, spec.resolution, positions.astype(np.float32),
