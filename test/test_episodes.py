@@ -255,3 +255,17 @@ def test_an_attempt_in_which_the_simulator_diverges_is_followed_by_the_next_in_a
     spec = TestStateSpec("Shirt", "canonicalization", count=1, seed=3, resolution=0.035, params=QUICK)
     [state] = make_test_states_in_parallel(WorldConfig(), CAMERA, spec, primitive=FAST)
     assert attempts == [1, 2] and state.coverage_0 > 0  # the second attempt ran after the garment was loaded again
+
+
+def test_a_goal_set_that_diverges_names_the_state_that_cannot_be_made(monkeypatch):
+    from medor_sim_bridge import episodes
+    from medor_sim_bridge.world import SimulationDivergedError
+
+    def diverges(*args, **kwargs):
+        raise SimulationDivergedError("mujoco: vertex -0.022 m below the table")
+
+    monkeypatch.setattr(episodes, "goal_set", diverges)
+    spec = TestStateSpec("Dress", "flattening", count=1, seed=24, resolution=0.035, params=QUICK)
+    with pytest.raises(RuntimeError, match=r"Dress state 0: the simulator diverged making its goal set \(garment "
+                                           r"seed 2400000: mujoco: vertex -0.022 m below the table\)"):
+        make_test_states_in_parallel(WorldConfig(), CAMERA, spec, primitive=FAST)

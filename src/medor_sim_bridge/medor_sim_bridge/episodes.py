@@ -249,7 +249,11 @@ def generate_test_state(world: ClothWorld, camera: PinholeCamera, spec: TestStat
     garment_seed = spec.garment_seed(index)
     garment = make_garment(spec.category, garment_seed, spec.resolution)
     world.load(garment)
-    goals = goal_set(world, garment, spec.params)
+    try:
+        goals = goal_set(world, garment, spec.params)
+    except SimulationDivergedError as error:  # no goals, so no state of this index (deterministic)
+        raise RuntimeError(f"{spec.category} state {index}: the simulator diverged making its goal set "
+                           f"(garment seed {garment_seed}: {error})") from None
     coverage_max = projected_area(goals[0], garment.faces)
     rng = np.random.default_rng([spec.seed, index])
     params = spec.params
