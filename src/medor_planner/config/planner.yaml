@@ -10,9 +10,10 @@ planner_node:
     # per garment category its own dynamics model (dynamics_node's model or extra_models) and
     # candidates, for one task, and for flattening its reward: "CATEGORY=MODEL:CANDIDATES[:REWARD], ...";
     # other categories: dynamics_node's model, num_candidates and flattening_reward. Shipped: the
-    # Oracle's measured choice for the categories without a perception model (docs/planning.md,
-    # "Per-category defaults"); Shirt and Trousers plan perceived meshes, where mujoco does not rank
-    flattening_models: "Dress=mujoco:40:area, Skirt=mujoco:40:area, Jumpsuit=mujoco:40:area"
+    # Oracle's measured choice for Dress and Skirt, which have no perception model (docs/planning.md,
+    # "Per-category defaults"); Shirt and Trousers plan perceived meshes, where mujoco does not rank;
+    # on Jumpsuit mujoco was not ahead of XPBD
+    flattening_models: "Dress=mujoco:40:area, Skirt=mujoco:40:area"
     canonicalization_models: ""
     seed: 0
     include_noop: true           # the paper adds a no-op; the Random baseline does not
