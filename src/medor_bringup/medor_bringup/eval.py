@@ -325,21 +325,25 @@ def planned_with(category: str, task: str, method: str, planner_params: dict, se
     import yaml
 
     from medor_core.paths import package_config
-    from medor_planner.planner import parse_model_choices
+    from medor_planner.planner import PlannerConfig, parse_model_choices
+    from medor_planner.sampler import SamplerConfig
 
     shipped = yaml.safe_load(package_config("medor_planner", "planner.yaml").read_text())["planner_node"][
         "ros__parameters"]
     values = {**shipped, **planner_params}
     table = str(values.get(f"{task}_models") or "").strip('"')
-    choice = parse_model_choices(table, f"{task}_models", rewards=task == "flattening").get(category)
+    # the planner's own per-category lookups (model_for, sampler_for, reward_for), not a copy of them
+    planner = PlannerConfig(task=task, sampler=SamplerConfig(num_candidates=int(values["num_candidates"])),
+                            flattening_reward=str(values["flattening_reward"]),
+                            category_models=parse_model_choices(table, f"{task}_models", rewards=task == "flattening"))
     if method == "ceiling":
         model = "the simulator"
     elif method == "random":
         model = "random"
     else:
-        model = choice.model if choice else str(settings.dynamics_params.get("model", settings.model_for(category)))
-    candidates = choice.candidates if choice else int(values["num_candidates"])
-    reward = choice.reward if choice and choice.reward else str(values["flattening_reward"])
+        model = planner.model_for(category) or str(settings.dynamics_params.get("model", settings.model_for(category)))
+    candidates = planner.sampler_for(category).num_candidates
+    reward = planner.reward_for(category)
     return f"{model}, {candidates}" + (f", {reward}" if task == "flattening" and method != "random" else "")
 
 
