@@ -198,10 +198,10 @@ def main() -> None:
                                         defaults.camera_height)
         world = make_world(world_config)
         for index in tqdm(args.indices, desc="regenerating states", unit="state"):
-            garment_seed = states[index].garment_seed
-            spec = TestStateSpec(states[index].category, "flattening", len(states), seed=garment_seed // 100_000,
+            test_seed, state_index = TestStateSpec.split_garment_seed(states[index].garment_seed)
+            spec = TestStateSpec(states[index].category, "flattening", len(states), seed=test_seed,
                                  resolution=states[index].resolution)
-            states[index] = generate_test_state(world, camera, spec, garment_seed % 100_000)
+            states[index] = generate_test_state(world, camera, spec, state_index)
         world.close()
         save_test_states(state_file, states)
     # the session only poses and observes the start states (under the physics they were made with)

@@ -173,6 +173,7 @@ def test_test_states_made_by_two_processes_are_the_states_made_by_one():
     alone = make_test_states_in_parallel(config, CAMERA, spec, workers=1, primitive=FAST)
     shared = make_test_states_in_parallel(config, CAMERA, spec, workers=2, primitive=FAST)
     assert [s.garment_seed for s in shared] == [400_000, 400_001, 400_002]
+    assert [TestStateSpec.split_garment_seed(s.garment_seed) for s in shared] == [(4, 0), (4, 1), (4, 2)]
     for one, two in zip(alone, shared):
         np.testing.assert_array_equal(one.positions, two.positions)
         np.testing.assert_array_equal(one.goals, two.goals)

@@ -207,6 +207,9 @@ def random_initial_state(world: ClothWorld, garment: Garment, camera: PinholeCam
     return positions
 
 
+GARMENT_SEEDS_PER_TEST_SEED = 100_000  # garment seed = test seed * this + state index
+
+
 @dataclass(frozen=True, eq=False)
 class TestState:
     """A saved initial state. positions: (V, 3) float32; goals: (order, V, 3) float32."""
@@ -240,7 +243,12 @@ class TestStateSpec:
 
     def garment_seed(self, index: int) -> int:
         """The garment seed of state ``index``."""
-        return self.seed * 100_000 + index
+        return self.seed * GARMENT_SEEDS_PER_TEST_SEED + index
+
+    @staticmethod
+    def split_garment_seed(garment_seed: int) -> tuple[int, int]:
+        """(test seed, state index) of a saved state's garment seed: the inverse of ``garment_seed``."""
+        return divmod(garment_seed, GARMENT_SEEDS_PER_TEST_SEED)
 
 
 def generate_test_state(world: ClothWorld, camera: PinholeCamera, spec: TestStateSpec, index: int,
