@@ -3,7 +3,7 @@
 <package format="3">
   <name>medor_bringup</name>
   <version>0.1.0</version>
-  <description>Runners of the MEDOR graph: medor-graph (start, watch and stop the sim-in-the-loop graph), medor-eval (the evaluation table), medor-record and medor-replay (rosbag2 MCAP bags with rosbags).</description>
+  <description>Runners of the MEDOR graph: medor-graph (start, watch and stop the sim-in-the-loop graph), medor-eval (the evaluation table), medor-compare (two set-ups on the same test states), medor-record and medor-replay (rosbag2 MCAP bags with rosbags).</description>
   <maintainer email="medor-dev@example.com">MEDOR developers</maintainer>
   <license>Apache-2.0</license>
 
@@ -18,6 +18,7 @@
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <!-- medor-record / medor-replay import the graph's message types by name (bag.message_class) -->

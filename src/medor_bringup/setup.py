@@ -16,11 +16,12 @@ setup(
     zip_safe=True,
     maintainer="MEDOR developers",
     maintainer_email="medor-dev@example.com",
-    description="Runners of the MEDOR graph: medor-graph (start, watch and stop the sim-in-the-loop graph), medor-eval (the evaluation table), medor-record and medor-replay (rosbag2 MCAP bags with rosbags).",
+    description="Runners of the MEDOR graph: medor-graph (start, watch and stop the sim-in-the-loop graph), medor-eval (the evaluation table), medor-compare (two set-ups on the same test states), medor-record and medor-replay (rosbag2 MCAP bags with rosbags).",
     license="Apache-2.0",
     entry_points={"console_scripts": [
         "medor-graph = medor_bringup.graph:main",
         "medor-eval = medor_bringup.eval:main",
+        "medor-compare = medor_bringup.compare:main",
         "medor-record = medor_bringup.record:main",
         "medor-replay = medor_bringup.replay:main",
     ]},

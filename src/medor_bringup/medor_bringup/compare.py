@@ -1,0 +1,262 @@
+"""``medor-compare``: two planner set-ups on the very same test states, with the spread that decides.
+
+A choice between two set-ups (a model, a candidate count, a reward) rests on a few test states whose
+NI spreads by +-0.4, so the difference of two table means says little by itself. This pairs the
+episodes of run A with those of run B state by state (same category, task and state index, and the
+same start: C_0 and C_max, or D_0, equal), pools the pairs of several run pairs (e.g. one pair per
+test seed), and reports per (category, task):
+
+- the mean NI of A and of B after each action, and the mean paired difference A - B;
+- a 95% bootstrap confidence interval of that mean difference (resampling the states; the
+  percentile interval of ``scipy.stats.bootstrap``), also with NI capped at 1 (a state's NI passes 1
+  when the garment ends larger than its C_max pose);
+- how many states each side won after the last action, and the Wilcoxon signed-rank p-value
+  (``scipy.stats.wilcoxon``) of the differences.
+
+Outputs: Markdown on stdout (and ``<out>/compare.md``), and with ``--out`` a plot per category and
+task of every state's NI after the last action, A against B (``<out>/compare_<category>_<task>.png``).
+
+    medor-compare --a runs/s23-shipped runs/s25-shipped --b runs/s23-xpbd runs/s25-xpbd \\
+        --labels shipped xpbd --out runs/compare-skirt
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from medor_bringup.evaluation import METHODS, ResultsStore
+
+#: The starts of two rows of one state agree to this (they are the same floats from the same file).
+_SAME_START_TOLERANCE = 1e-9
+
+
+@dataclass(frozen=True)
+class PairedState:
+    """One test state planned by both set-ups. ni_a, ni_b: (actions,) NI after each pick-and-place."""
+
+    category: str
+    task: str
+    label: str  # "<run of A> state <index>"
+    ni_a: np.ndarray
+    ni_b: np.ndarray
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """A against B on the states of one (category, task). Arrays: (actions,)."""
+
+    category: str
+    task: str
+    states: int
+    mean_a: np.ndarray
+    mean_b: np.ndarray
+    difference: np.ndarray  # mean of A - B
+    low: np.ndarray  # 95% bootstrap interval of the mean difference
+    high: np.ndarray
+    capped_difference: float  # after the last action, NI capped at 1
+    capped_low: float
+    capped_high: float
+    wins_a: int  # states where A ended higher after the last action
+    wins_b: int
+    wilcoxon_p: float  # nan when every difference is 0 or there is one state
+
+
+def _start(row: dict) -> tuple:
+    return tuple(row.get(name) for name in ("c_0", "c_max", "d_0"))
+
+
+def _same_start(one: tuple, two: tuple) -> bool:
+    for a, b in zip(one, two):
+        if (a is None) != (b is None):
+            return False
+        if a is not None and abs(a - b) > _SAME_START_TOLERANCE:
+            return False
+    return True
+
+
+def pair_rows(rows_a: list[dict], rows_b: list[dict], method_a: str, method_b: str, run_a: str = "A",
+              run_b: str = "B", actions: int | None = None) -> list[PairedState]:
+    """The states both runs planned (``method_a`` in ``rows_a``, ``method_b`` in ``rows_b``), in A's order.
+
+    Raises ValueError naming the state when a state index of both runs has a different start (the
+    runs were made on different test states), and when the two runs share no state."""
+    by_key_b = {(r["category"], r["task"], r["state"]): r for r in rows_b if r["method"] == method_b}
+    pairs = []
+    for row in sorted((r for r in rows_a if r["method"] == method_a),
+                      key=lambda r: (r["category"], r["task"], r["state"])):
+        key = (row["category"], row["task"], row["state"])
+        other = by_key_b.get(key)
+        if other is None:
+            continue
+        if not _same_start(_start(row), _start(other)):
+            raise ValueError(f"{row['category']} {row['task']} state {row['state']}: {run_a} and {run_b} start "
+                             f"from different test states (C_0, C_max, D_0 {_start(row)} against {_start(other)}); "
+                             f"copy one run's test_states/ into the other's before running it")
+        steps = min(len(row["ni"]), len(other["ni"])) if actions is None else actions
+        if len(row["ni"]) < steps or len(other["ni"]) < steps:
+            raise ValueError(f"{row['category']} {row['task']} state {row['state']}: fewer than {steps} actions "
+                             f"in {run_a if len(row['ni']) < steps else run_b}")
+        pairs.append(PairedState(row["category"], row["task"], f"{run_a} state {row['state']}",
+                                 np.asarray(row["ni"][:steps], float), np.asarray(other["ni"][:steps], float)))
+    if not pairs:
+        raise ValueError(f"{run_a} ({method_a}) and {run_b} ({method_b}) share no finished episode")
+    return pairs
+
+
+def _interval(differences: np.ndarray, resamples: int, seed: int) -> tuple[float, float]:
+    """95% percentile bootstrap interval of the mean over states (nan, nan for a single state)."""
+    from scipy.stats import bootstrap
+
+    if len(differences) < 2:
+        return math.nan, math.nan
+    if np.all(differences == differences[0]):
+        return float(differences[0]), float(differences[0])
+    result = bootstrap((differences,), np.mean, confidence_level=0.95, n_resamples=resamples,
+                       method="percentile", rng=np.random.default_rng(seed))
+    return float(result.confidence_interval.low), float(result.confidence_interval.high)
+
+
+def compare(pairs: list[PairedState], resamples: int = 9999, seed: int = 0) -> list[Comparison]:
+    """One Comparison per (category, task) of ``pairs``, in their order of appearance."""
+    from scipy.stats import wilcoxon
+
+    groups: dict[tuple, list[PairedState]] = {}
+    for pair in pairs:
+        groups.setdefault((pair.category, pair.task), []).append(pair)
+    comparisons = []
+    for (category, task), group in groups.items():
+        steps = min(len(p.ni_a) for p in group)
+        a = np.stack([p.ni_a[:steps] for p in group])  # (states, actions)
+        b = np.stack([p.ni_b[:steps] for p in group])
+        differences = a - b
+        intervals = [_interval(differences[:, k], resamples, seed) for k in range(steps)]
+        capped = np.minimum(a[:, -1], 1.0) - np.minimum(b[:, -1], 1.0)
+        capped_low, capped_high = _interval(capped, resamples, seed)
+        last = differences[:, -1]
+        p_value = math.nan
+        if len(group) > 1 and np.any(last != 0):
+            p_value = float(wilcoxon(last).pvalue)
+        comparisons.append(Comparison(
+            category=category, task=task, states=len(group), mean_a=a.mean(axis=0), mean_b=b.mean(axis=0),
+            difference=differences.mean(axis=0), low=np.array([i[0] for i in intervals]),
+            high=np.array([i[1] for i in intervals]), capped_difference=float(capped.mean()),
+            capped_low=capped_low, capped_high=capped_high, wins_a=int(np.sum(last > 0)),
+            wins_b=int(np.sum(last < 0)), wilcoxon_p=p_value))
+    return comparisons
+
+
+def _series(values: np.ndarray) -> str:
+    return " / ".join(f"{v:.2f}" for v in values)
+
+
+def _with_interval(value: float, low: float, high: float) -> str:
+    if math.isnan(low):
+        return f"{value:+.2f}"
+    return f"{value:+.2f} [{low:+.2f}, {high:+.2f}]"
+
+
+def comparison_markdown(comparisons: list[Comparison], label_a: str, label_b: str) -> str:
+    """The comparison table: one row per (category, task)."""
+    lines = [f"A = {label_a}, B = {label_b}; NI after each action, mean over the paired states; "
+             "intervals: 95% bootstrap of the mean difference over states.", "",
+             f"| category | task | states | A ({label_a}) | B ({label_b}) | A - B after each | A - B after the last "
+             f"[95%] | capped at 1 [95%] | states won A / B | Wilcoxon p |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for c in comparisons:
+        p_value = "-" if math.isnan(c.wilcoxon_p) else f"{c.wilcoxon_p:.2f}"
+        lines.append(f"| {c.category} | {c.task} | {c.states} | {_series(c.mean_a)} | {_series(c.mean_b)} | "
+                     f"{' / '.join(f'{d:+.2f}' for d in c.difference)} | "
+                     f"{_with_interval(c.difference[-1], c.low[-1], c.high[-1])} | "
+                     f"{_with_interval(c.capped_difference, c.capped_low, c.capped_high)} | "
+                     f"{c.wins_a} / {c.wins_b} | {p_value} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_pairs(path: str | Path, pairs: list[PairedState], category: str, task: str, label_a: str,
+               label_b: str) -> None:
+    """Every state's NI after the last action, A against B, with the diagonal (written atomically)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    group = [p for p in pairs if (p.category, p.task) == (category, task)]
+    a = np.array([p.ni_a[-1] for p in group])
+    b = np.array([p.ni_b[-1] for p in group])
+    low, high = min(a.min(), b.min(), 0.0) - 0.05, max(a.max(), b.max(), 1.0) + 0.05
+    fig, ax = plt.subplots(figsize=(4.4, 4.2))
+    ax.plot([low, high], [low, high], color="grey", lw=0.8)
+    ax.scatter(b, a, s=24)
+    ax.set(xlim=(low, high), ylim=(low, high), xlabel=f"B: {label_b}", ylabel=f"A: {label_a}",
+           title=f"{category} {task}: NI after {len(group[0].ni_a)}, {len(group)} states")
+    ax.set_aspect("equal")
+    fig.tight_layout()
+    tmp = Path(path).with_name(f".{Path(path).name}.tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="medor-compare", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--a", nargs="+", required=True, metavar="RUN", help="medor-eval output folders of set-up A")
+    parser.add_argument("--b", nargs="+", required=True, metavar="RUN",
+                        help="the folders of set-up B, made on the same test states, in the order of --a")
+    parser.add_argument("--method-a", default="oracle", choices=METHODS)
+    parser.add_argument("--method-b", default=None, choices=METHODS, help="default: --method-a")
+    parser.add_argument("--labels", nargs=2, default=("A", "B"), metavar=("A", "B"))
+    parser.add_argument("--categories", nargs="+", default=None)
+    parser.add_argument("--tasks", nargs="+", default=None, choices=("flattening", "canonicalization"))
+    parser.add_argument("--actions", type=int, default=None, help="compare after this many (default: all both ran)")
+    parser.add_argument("--resamples", type=int, default=9999, help="bootstrap resamples")
+    parser.add_argument("--out", type=Path, default=None, help="folder for compare.md and the plots")
+    args = parser.parse_args(argv)
+    method_b = args.method_b or args.method_a
+    if len(args.a) != len(args.b):
+        parser.error(f"--a names {len(args.a)} runs and --b {len(args.b)}: give them in pairs")
+    pairs: list[PairedState] = []
+    try:
+        for run_a, run_b in zip(args.a, args.b):
+            rows = []
+            for run in (run_a, run_b):
+                results = Path(run) / "results.jsonl"
+                if not results.is_file():
+                    raise ValueError(f"{results}: no such file (not a medor-eval output folder)")
+                rows.append(ResultsStore(results).read())
+            pairs += pair_rows(rows[0], rows[1], args.method_a, method_b, str(run_a), str(run_b), args.actions)
+    except ValueError as error:
+        print(f"medor-compare: {error}", file=sys.stderr)
+        return 2
+    pairs = [p for p in pairs if (args.categories is None or p.category in args.categories)
+             and (args.tasks is None or p.task in args.tasks)]
+    if not pairs:
+        print("medor-compare: no paired state of the chosen categories and tasks", file=sys.stderr)
+        return 2
+    label_a, label_b = args.labels
+    comparisons = compare(pairs, args.resamples)
+    text = comparison_markdown(comparisons, label_a, label_b)
+    print(text, end="")
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        _write_atomically(args.out / "compare.md", text)
+        for c in comparisons:
+            plot_pairs(args.out / f"compare_{c.category.lower()}_{c.task}.png", pairs, c.category, c.task,
+                       label_a, label_b)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,91 @@
+"""medor-compare: pairing two runs state by state, the paired statistics, and the command's errors."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from medor_bringup.compare import compare, comparison_markdown, main, pair_rows
+
+
+def _row(method, state, ni, category="Skirt", task="flattening", c_0=0.03, c_max=0.07):
+    return {"method": method, "category": category, "task": task, "state": state, "ni": list(ni),
+            "c_0": c_0 + state * 1e-3, "c_max": c_max, "d_0": None}
+
+
+def _write_run(folder, rows):
+    folder.mkdir(parents=True)
+    (folder / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return folder
+
+
+def test_pairs_match_states_and_the_statistics_are_those_of_the_differences():
+    a = [_row("oracle", s, ni) for s, ni in enumerate([(0.2, 0.5, 1.2), (0.1, 0.3, 0.6), (0.0, 0.2, 0.4)])]
+    b = [_row("oracle", s, ni) for s, ni in enumerate([(0.1, 0.4, 0.9), (0.3, 0.4, 0.7), (0.0, 0.1, 0.1)])]
+    b.append(_row("oracle", 7, (0.5, 0.5, 0.5)))  # B only: not paired
+    pairs = pair_rows(a, b, "oracle", "oracle")
+    assert [p.label for p in pairs] == ["A state 0", "A state 1", "A state 2"]
+    (result,) = compare(pairs, resamples=999)
+    assert result.states == 3 and (result.category, result.task) == ("Skirt", "flattening")
+    np.testing.assert_allclose(result.mean_a, [0.1, 1.0 / 3, 2.2 / 3])
+    np.testing.assert_allclose(result.difference, [-1 / 30, 0.1 / 3, 0.5 / 3])
+    assert result.low[-1] <= result.difference[-1] <= result.high[-1]
+    assert (result.wins_a, result.wins_b) == (2, 1)
+    # capped at 1: state 0's 1.2 against 0.9 counts as 1.0 against 0.9
+    assert result.capped_difference == pytest.approx((0.1 - 0.1 + 0.3) / 3)
+    assert 0 < result.wilcoxon_p <= 1
+    table = comparison_markdown([result], "mujoco", "xpbd")
+    assert "| Skirt | flattening | 3 | 0.10 / 0.33 / 0.73 |" in table and "| 2 / 1 |" in table
+
+
+def test_a_method_against_another_of_the_same_run():
+    rows = [_row("oracle", 0, (0.5,)), _row("oracle", 1, (0.7,)), _row("random", 0, (0.1,)), _row("random", 1, (0.2,))]
+    (result,) = compare(pair_rows(rows, rows, "oracle", "random"))
+    np.testing.assert_allclose(result.difference, [0.45])
+    assert (result.wins_a, result.wins_b) == (2, 0)
+
+
+def test_one_state_has_no_interval_and_equal_runs_no_p_value():
+    (one,) = compare(pair_rows([_row("oracle", 0, (0.5,))], [_row("oracle", 0, (0.2,))], "oracle", "oracle"))
+    assert math.isnan(one.low[0]) and math.isnan(one.wilcoxon_p)
+    rows = [_row("oracle", s, (0.4,)) for s in range(3)]
+    (same,) = compare(pair_rows(rows, rows, "oracle", "oracle"))
+    assert same.difference[0] == 0 and same.low[0] == same.high[0] == 0 and math.isnan(same.wilcoxon_p)
+
+
+def test_runs_on_different_test_states_are_refused_naming_the_state():
+    a = [_row("oracle", 0, (0.5,)), _row("oracle", 1, (0.5,))]
+    b = [_row("oracle", 0, (0.5,)), _row("oracle", 1, (0.5,), c_max=0.08)]
+    with pytest.raises(ValueError, match="Skirt flattening state 1: A and B start from different test states"):
+        pair_rows(a, b, "oracle", "oracle")
+    with pytest.raises(ValueError, match="share no finished episode"):
+        pair_rows(a, b, "oracle", "random")
+
+
+def test_the_command_pools_run_pairs_and_writes_the_table_and_plot(tmp_path, capsys):
+    seed_1 = [_row("oracle", s, (0.3, 0.6)) for s in range(2)]
+    seed_2 = [_row("oracle", s, (0.2, 0.4), c_0=0.02) for s in range(2)]
+    a1 = _write_run(tmp_path / "a1", seed_1)
+    a2 = _write_run(tmp_path / "a2", seed_2)
+    b1 = _write_run(tmp_path / "b1", [dict(r, ni=[0.1, 0.2]) for r in seed_1])
+    b2 = _write_run(tmp_path / "b2", [dict(r, ni=[0.1, 0.5]) for r in seed_2])
+    out = tmp_path / "cmp"
+    assert main(["--a", str(a1), str(a2), "--b", str(b1), str(b2), "--labels", "new", "old", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "| Skirt | flattening | 4 | 0.25 / 0.50 | 0.10 / 0.35 | +0.15 / +0.15 |" in printed
+    assert (out / "compare.md").read_text() == printed
+    assert (out / "compare_skirt_flattening.png").stat().st_size > 0
+
+
+def test_the_command_fails_clearly(tmp_path, capsys):
+    run = _write_run(tmp_path / "run", [_row("oracle", 0, (0.3,))])
+    assert main(["--a", str(run), "--b", str(tmp_path / "missing")]) == 2
+    assert "missing/results.jsonl: no such file" in capsys.readouterr().err
+    assert main(["--a", str(run), "--b", str(run), "--categories", "Dress"]) == 2
+    assert "no paired state" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--a", str(run), str(run), "--b", str(run)])
+    assert "give them in pairs" in capsys.readouterr().err
