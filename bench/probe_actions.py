@@ -171,6 +171,9 @@ def main() -> None:
     parser.add_argument("--distance", type=float, nargs=2, default=SamplerConfig.distance_range, metavar=("MIN", "MAX"))
     parser.add_argument("--vertical", type=float, nargs=2, default=SamplerConfig.vertical_range, metavar=("MIN", "MAX"),
                         help="the sampler's vertical_range: the place direction's vertical component (the lift)")
+    parser.add_argument("--outward", type=float, default=SamplerConfig.outward_probability, metavar="P",
+                        help="the sampler's outward_probability: that share of places pulled away from the "
+                        "cloth's centre")
     parser.add_argument("--mujoco", nargs="*", default=[], metavar="NAME=VALUE")
     parser.add_argument("--regenerate", action="store_true", help="make the test states again under the overrides")
     parser.add_argument("--xpbd", metavar="PARAMS_FILE", help="also score XPBD's predictions of the candidates "
@@ -224,7 +227,8 @@ def main() -> None:
     with tqdm(total=len(args.pick_strategies) * len(args.indices), desc="states", unit="state") as bar:
         for strategy in args.pick_strategies:
             sampler = SamplerConfig(num_candidates=args.candidates, include_noop=False, pick_strategy=strategy,
-                                    distance_range=tuple(args.distance), vertical_range=tuple(args.vertical))
+                                    distance_range=tuple(args.distance), vertical_range=tuple(args.vertical),
+                                    outward_probability=args.outward)
             for index in args.indices:
                 rng = np.random.default_rng([args.seed, index])
                 # the drift depends on the start state only: measured with the first strategy's candidates

@@ -94,6 +94,37 @@ def test_corner_picks_gather_at_the_corners_of_the_silhouette_and_stay_visible_v
     assert bbox < 0.3 and at_corners > 0.8, (bbox, at_corners)
 
 
+def test_outward_pulls_head_away_from_the_centre_with_the_same_lengths_and_lifts():
+    sheet = flat_sheet(9, 0.16)
+    moves, picks = {}, {}
+    for probability in (0.0, 1.0):
+        config = SamplerConfig(num_candidates=300, include_noop=False, pick_strategy="bbox", distance_range=(0.05, 0.12),
+                               outward_probability=probability, outward_spread_deg=30.0)
+        candidates = sample_actions(sheet, CAMERA, np.random.default_rng(5), config)
+        moves[probability], picks[probability] = candidates.places - candidates.picks, candidates.picks
+    np.testing.assert_array_equal(picks[0.0], picks[1.0])
+    # the same draws of length and lift (pulls of 12 cm from the sheet stay inside the workspace: none clipped)
+    np.testing.assert_allclose(np.linalg.norm(moves[1.0][:, :2], axis=1), np.linalg.norm(moves[0.0][:, :2], axis=1))
+    np.testing.assert_allclose(moves[1.0][:, 2], moves[0.0][:, 2])
+    away = picks[1.0][:, :2] - sheet.positions[:, :2].mean(axis=0)
+    cosine = (away * moves[1.0][:, :2]).sum(1) / np.linalg.norm(away, axis=1) / np.linalg.norm(moves[1.0][:, :2], axis=1)
+    off_centre = np.linalg.norm(away, axis=1) > 1e-6  # a pick at the centre has no outward heading to check
+    assert off_centre.mean() > 0.9 and (cosine[off_centre] >= np.cos(np.deg2rad(30.0)) - 1e-9).all()
+    uniform = (away * moves[0.0][:, :2]).sum(1)
+    assert (uniform > 0).mean() == pytest.approx(0.5, abs=0.1), "outward_probability 0: the paper's uniform headings"
+    half = sample_actions(sheet, CAMERA, np.random.default_rng(5), SamplerConfig(
+        num_candidates=300, include_noop=False, pick_strategy="bbox", outward_probability=0.5))
+    outward_share = ((half.places - half.picks)[:, :2] * away).sum(1) > 0
+    assert outward_share.mean() == pytest.approx(0.75, abs=0.1)  # half outward, half of the rest by chance
+
+
+def test_an_outward_probability_outside_0_1_is_refused():
+    from medor_core.types import InvalidDataError
+
+    with pytest.raises(InvalidDataError, match="outward_probability"):
+        SamplerConfig(outward_probability=1.5)
+
+
 def test_an_unknown_pick_strategy_is_refused():
     from medor_core.types import InvalidDataError
 

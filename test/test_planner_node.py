@@ -276,3 +276,14 @@ def test_max_place_distance_sets_the_samplers_longest_pull():
     assert PlannerNode.loop_config(values).planner.sampler.distance_range == (0.05, 0.2)  # the paper's
     values["max_place_distance"] = 0.3
     assert PlannerNode.loop_config(values).planner.sampler.distance_range == (0.05, 0.3)
+
+
+def test_outward_parameters_set_the_samplers_outward_pulls():
+    from medor_planner.planner_node import PARAMETERS, PlannerNode
+
+    values = {spec.name: spec.default for spec in PARAMETERS}
+    sampler = PlannerNode.loop_config(values).planner.sampler
+    assert (sampler.outward_probability, sampler.outward_spread_deg) == (0.0, 45.0)  # the paper's uniform headings
+    values.update(outward_probability=0.5, outward_spread_deg=30.0)
+    sampler = PlannerNode.loop_config(values).planner.sampler
+    assert (sampler.outward_probability, sampler.outward_spread_deg) == (0.5, 30.0)

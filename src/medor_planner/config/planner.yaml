@@ -20,6 +20,8 @@ planner_node:
     noop_resamples: 0            # no-op predicted best: sample new candidates this many times first
     pick_strategy: corners       # corners (Harris corners of the silhouette, as the data) | bbox (reference code)
     max_place_distance: 0.2      # m: places U[0.05, this] from their picks (paper; 0.3: docs/planning.md)
+    outward_probability: 0.0     # share of places pulled away from the cloth's centre (0: paper; docs/planning.md)
+    outward_spread_deg: 45.0     # outward pulls: heading within this of straight away from the centre
     rollouts_service: /medor/predict_rollouts   # /sim/predict_rollouts: the simulator itself (a ceiling)
     method: medor                # carried by goals and /medor/decision
     in_process: false            # true: run the rollout engine here instead of calling dynamics_node

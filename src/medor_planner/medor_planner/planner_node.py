@@ -95,6 +95,11 @@ PARAMETERS = [
                   "projected bounding box)", choices=PICK_STRATEGIES),
     ParameterSpec("max_place_distance", SamplerConfig.distance_range[1], "places lie U[0.05 m, this] from their "
                   "picks (paper and reference code: 0.2 m)", low=0.06, high=0.6),
+    ParameterSpec("outward_probability", SamplerConfig.outward_probability, "share of places pulled away from the "
+                  "cloth's centre (heading turned within outward_spread_deg; 0: the paper's uniform headings)",
+                  low=0.0, high=1.0),
+    ParameterSpec("outward_spread_deg", SamplerConfig.outward_spread_deg, "outward pulls: the heading's largest "
+                  "turn from straight away from the centre, degrees", low=0.0, high=180.0),
     ParameterSpec("rollouts_service", PREDICT_ROLLOUTS_SERVICE,
                   "the dynamics service: /medor/predict_rollouts, or /sim/predict_rollouts (the simulator: a ceiling)"),
     ParameterSpec("method", "medor", "method name carried by goals and decisions (medor, oracle, vcd, ...)"),
@@ -186,7 +191,9 @@ class PlannerNode(Node):
     def loop_config(values: dict) -> LoopConfig:
         sampler = SamplerConfig(num_candidates=values["num_candidates"], include_noop=values["include_noop"],
                                 pick_strategy=values["pick_strategy"],
-                                distance_range=(SamplerConfig.distance_range[0], values["max_place_distance"]))
+                                distance_range=(SamplerConfig.distance_range[0], values["max_place_distance"]),
+                                outward_probability=values["outward_probability"],
+                                outward_spread_deg=values["outward_spread_deg"])
         planner = PlannerConfig(task=values["task"], sampler=sampler, flattening_reward=values["flattening_reward"],
                                 coverage_radius=values["coverage_radius"],
                                 category_models=PlannerNode.task_models(values))

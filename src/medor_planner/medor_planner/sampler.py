@@ -18,7 +18,9 @@ U[0.05, 0.3] raised the Oracle's flattening NI after 3 in 8 of 10 runs on the st
 on, but not on 5 fresh Shirt states: docs/planning.md "Longer pulls"). Places are clipped into the
 workspace, which the executor would otherwise reject (redrawing them instead, up to 20 times, did
 not help: best of 30 simulated candidates on 5 Trousers states NI +0.26 against +0.29 clipped). A
-no-op (place = pick) is appended when ``include_noop``.
+no-op (place = pick) is appended when ``include_noop``. ``outward_probability`` (0 by default, the
+paper's) turns that share of the place directions away from the cloth's centre (docs/planning.md
+"Outward pulls").
 """
 
 from __future__ import annotations
@@ -49,10 +51,17 @@ class SamplerConfig:
     # reference code: U(0, 0.5), the only source of lift
     vertical_range: tuple[float, float] = (0.0, 0.5)
     workspace_half_extent: float = WORKSPACE_HALF_EXTENT_M  # places are clipped into the workspace
+    # share of places pulled away from the cloth's centre (the horizontal direction from the visible
+    # vertices' mean through the pick, turned by U(-outward_spread_deg, +outward_spread_deg)); 0 = the
+    # paper's uniform directions (and the same draws as before the option); meant for flattening
+    outward_probability: float = 0.0
+    outward_spread_deg: float = 45.0
 
     def __post_init__(self) -> None:
         if self.pick_strategy not in PICK_STRATEGIES:
             raise InvalidDataError(f"pick_strategy: {self.pick_strategy!r} is not one of {PICK_STRATEGIES}")
+        if not 0.0 <= self.outward_probability <= 1.0:
+            raise InvalidDataError(f"outward_probability: {self.outward_probability} is not in [0, 1]")
 
 
 @dataclass(frozen=True, eq=False)
@@ -101,11 +110,22 @@ def _world_rays(camera: PinholeCamera, uv: np.ndarray) -> np.ndarray:
     return rays @ camera.world_from_camera[:3, :3].T
 
 
-def _offsets(rng: np.random.Generator, n: int, config: SamplerConfig) -> np.ndarray:
+def _offsets(rng: np.random.Generator, picks: np.ndarray, centre: np.ndarray, config: SamplerConfig) -> np.ndarray:
+    """(n, 3) place - pick for picks (n, 3); centre (2,): the cloth's centre for outward pulls."""
+    n = len(picks)
     direction = np.column_stack([rng.uniform(-0.5, 0.5, n), rng.uniform(-0.5, 0.5, n),
                                  rng.uniform(*config.vertical_range, n)])
     direction /= np.linalg.norm(direction, axis=1, keepdims=True).clip(1e-9)
-    return direction * rng.uniform(*config.distance_range, size=(n, 1))
+    offsets = direction * rng.uniform(*config.distance_range, size=(n, 1))
+    if config.outward_probability > 0.0:
+        # the same horizontal length and lift, only the heading turned away from the centre
+        outward = rng.random(n) < config.outward_probability
+        spread = np.deg2rad(config.outward_spread_deg)
+        heading = np.arctan2(picks[:, 1] - centre[1], picks[:, 0] - centre[0]) + rng.uniform(-spread, spread, n)
+        horizontal = np.linalg.norm(offsets[:, :2], axis=1)
+        offsets[outward, 0] = (horizontal * np.cos(heading))[outward]
+        offsets[outward, 1] = (horizontal * np.sin(heading))[outward]
+    return offsets
 
 
 def sample_actions(mesh: ClothMesh, camera: PinholeCamera, rng: np.random.Generator,
@@ -121,7 +141,7 @@ def sample_actions(mesh: ClothMesh, camera: PinholeCamera, rng: np.random.Genera
         points = _bbox_pick_points(positions, candidates, camera, k, rng, config)
     nearest = candidates[np.argmin(((points[:, None, :] - positions[None, candidates]) ** 2).sum(-1), axis=1)]
     picks = positions[nearest]
-    places = picks + _offsets(rng, k, config)
+    places = picks + _offsets(rng, picks, positions[candidates, :2].mean(axis=0), config)
     places[:, :2] = np.clip(places[:, :2], -config.workspace_half_extent, config.workspace_half_extent)
     if config.include_noop:
         picks = np.vstack([picks, positions[candidates[0]]])
