@@ -32,28 +32,31 @@ def test_pairs_match_states_and_the_statistics_are_those_of_the_differences():
     assert result.states == 3 and (result.category, result.task) == ("Skirt", "flattening")
     np.testing.assert_allclose(result.mean_a, [0.1, 1.0 / 3, 2.2 / 3])
     np.testing.assert_allclose(result.difference, [-1 / 30, 0.1 / 3, 0.5 / 3])
-    assert result.low[-1] <= result.difference[-1] <= result.high[-1]
-    assert (result.wins_a, result.wins_b) == (2, 1)
+    assert (result.low <= result.difference).all() and (result.difference <= result.high).all()
+    np.testing.assert_array_equal(result.wins_a, [1, 2, 2])  # after 1 one tie
+    np.testing.assert_array_equal(result.wins_b, [1, 1, 1])
     # capped at 1: state 0's 1.2 against 0.9 counts as 1.0 against 0.9
-    assert result.capped_difference == pytest.approx((0.1 - 0.1 + 0.3) / 3)
-    assert 0 < result.wilcoxon_p <= 1
+    assert result.capped_difference[-1] == pytest.approx((0.1 - 0.1 + 0.3) / 3)
+    np.testing.assert_allclose(result.capped_difference[:2], result.difference[:2])
+    assert (0 < result.wilcoxon_p).all() and (result.wilcoxon_p <= 1).all()
     table = comparison_markdown([result], "mujoco", "xpbd")
-    assert "| Skirt | flattening | 3 | 0.10 / 0.33 / 0.73 |" in table and "| 2 / 1 |" in table
+    assert "| Skirt | flattening | 3 | 1 | 0.10 | 0.13 | -0.03 [" in table
+    assert "| Skirt | flattening | 3 | 3 | 0.73 | 0.57 | +0.17 [" in table and "| 2 / 1 |" in table
 
 
 def test_a_method_against_another_of_the_same_run():
     rows = [_row("oracle", 0, (0.5,)), _row("oracle", 1, (0.7,)), _row("random", 0, (0.1,)), _row("random", 1, (0.2,))]
     (result,) = compare(pair_rows(rows, rows, "oracle", "random"))
     np.testing.assert_allclose(result.difference, [0.45])
-    assert (result.wins_a, result.wins_b) == (2, 0)
+    assert (result.wins_a[0], result.wins_b[0]) == (2, 0)
 
 
 def test_one_state_has_no_interval_and_equal_runs_no_p_value():
     (one,) = compare(pair_rows([_row("oracle", 0, (0.5,))], [_row("oracle", 0, (0.2,))], "oracle", "oracle"))
-    assert math.isnan(one.low[0]) and math.isnan(one.wilcoxon_p)
+    assert math.isnan(one.low[0]) and math.isnan(one.wilcoxon_p[0])
     rows = [_row("oracle", s, (0.4,)) for s in range(3)]
     (same,) = compare(pair_rows(rows, rows, "oracle", "oracle"))
-    assert same.difference[0] == 0 and same.low[0] == same.high[0] == 0 and math.isnan(same.wilcoxon_p)
+    assert same.difference[0] == 0 and same.low[0] == same.high[0] == 0 and math.isnan(same.wilcoxon_p[0])
 
 
 def test_runs_on_different_test_states_are_refused_naming_the_state():
@@ -75,7 +78,8 @@ def test_the_command_pools_run_pairs_and_writes_the_table_and_plot(tmp_path, cap
     out = tmp_path / "cmp"
     assert main(["--a", str(a1), str(a2), "--b", str(b1), str(b2), "--labels", "new", "old", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "| Skirt | flattening | 4 | 0.25 / 0.50 | 0.10 / 0.35 | +0.15 / +0.15 |" in printed
+    assert "| Skirt | flattening | 4 | 1 | 0.25 | 0.10 | +0.15 [+0.10, +0.20] |" in printed
+    assert "| Skirt | flattening | 4 | 2 | 0.50 | 0.35 | +0.15 [-0.10, +0.40] |" in printed
     assert (out / "compare.md").read_text() == printed
     assert (out / "compare_skirt_flattening.png").stat().st_size > 0
 

@@ -6,12 +6,14 @@ episodes of run A with those of run B state by state (same category, task and st
 same start: C_0 and C_max, or D_0, equal), pools the pairs of several run pairs (e.g. one pair per
 test seed), and reports per (category, task):
 
-- the mean NI of A and of B after each action, and the mean paired difference A - B;
+after each number of actions:
+
+- the mean NI of A and of B, and the mean paired difference A - B;
 - a 95% bootstrap confidence interval of that mean difference (resampling the states; the
   percentile interval of ``scipy.stats.bootstrap``), also with NI capped at 1 (a state's NI passes 1
   when the garment ends larger than its C_max pose);
-- how many states each side won after the last action, and the Wilcoxon signed-rank p-value
-  (``scipy.stats.wilcoxon``) of the differences.
+- how many states each side won, and the Wilcoxon signed-rank p-value (``scipy.stats.wilcoxon``)
+  of the differences.
 
 Outputs: Markdown on stdout (and ``<out>/compare.md``), and with ``--out`` a plot per category and
 task of every state's NI after the last action, A against B (``<out>/compare_<category>_<task>.png``).
@@ -50,7 +52,7 @@ class PairedState:
 
 @dataclass(frozen=True)
 class Comparison:
-    """A against B on the states of one (category, task). Arrays: (actions,)."""
+    """A against B on the states of one (category, task). Arrays: (actions,), entry k after k + 1 actions."""
 
     category: str
     task: str
@@ -58,14 +60,14 @@ class Comparison:
     mean_a: np.ndarray
     mean_b: np.ndarray
     difference: np.ndarray  # mean of A - B
-    low: np.ndarray  # 95% bootstrap interval of the mean difference
+    low: np.ndarray  # 95% bootstrap interval of the mean difference (nan for one state)
     high: np.ndarray
-    capped_difference: float  # after the last action, NI capped at 1
-    capped_low: float
-    capped_high: float
-    wins_a: int  # states where A ended higher after the last action
-    wins_b: int
-    wilcoxon_p: float  # nan when every difference is 0 or there is one state
+    capped_difference: np.ndarray  # the same with NI capped at 1
+    capped_low: np.ndarray
+    capped_high: np.ndarray
+    wins_a: np.ndarray  # states where A ended higher
+    wins_b: np.ndarray
+    wilcoxon_p: np.ndarray  # nan where every difference is 0 or there is one state
 
 
 def _start(row: dict) -> tuple:
@@ -123,10 +125,16 @@ def _interval(differences: np.ndarray, resamples: int, seed: int) -> tuple[float
     return float(result.confidence_interval.low), float(result.confidence_interval.high)
 
 
-def compare(pairs: list[PairedState], resamples: int = 9999, seed: int = 0) -> list[Comparison]:
-    """One Comparison per (category, task) of ``pairs``, in their order of appearance."""
+def _p_value(differences: np.ndarray) -> float:
     from scipy.stats import wilcoxon
 
+    if len(differences) < 2 or np.all(differences == 0):
+        return math.nan
+    return float(wilcoxon(differences).pvalue)
+
+
+def compare(pairs: list[PairedState], resamples: int = 9999, seed: int = 0) -> list[Comparison]:
+    """One Comparison per (category, task) of ``pairs``, in their order of appearance."""
     groups: dict[tuple, list[PairedState]] = {}
     for pair in pairs:
         groups.setdefault((pair.category, pair.task), []).append(pair)
@@ -136,24 +144,17 @@ def compare(pairs: list[PairedState], resamples: int = 9999, seed: int = 0) -> l
         a = np.stack([p.ni_a[:steps] for p in group])  # (states, actions)
         b = np.stack([p.ni_b[:steps] for p in group])
         differences = a - b
-        intervals = [_interval(differences[:, k], resamples, seed) for k in range(steps)]
-        capped = np.minimum(a[:, -1], 1.0) - np.minimum(b[:, -1], 1.0)
-        capped_low, capped_high = _interval(capped, resamples, seed)
-        last = differences[:, -1]
-        p_value = math.nan
-        if len(group) > 1 and np.any(last != 0):
-            p_value = float(wilcoxon(last).pvalue)
+        capped = np.minimum(a, 1.0) - np.minimum(b, 1.0)
+        intervals = np.array([_interval(differences[:, k], resamples, seed) for k in range(steps)])
+        capped_intervals = np.array([_interval(capped[:, k], resamples, seed) for k in range(steps)])
         comparisons.append(Comparison(
             category=category, task=task, states=len(group), mean_a=a.mean(axis=0), mean_b=b.mean(axis=0),
-            difference=differences.mean(axis=0), low=np.array([i[0] for i in intervals]),
-            high=np.array([i[1] for i in intervals]), capped_difference=float(capped.mean()),
-            capped_low=capped_low, capped_high=capped_high, wins_a=int(np.sum(last > 0)),
-            wins_b=int(np.sum(last < 0)), wilcoxon_p=p_value))
+            difference=differences.mean(axis=0), low=intervals[:, 0], high=intervals[:, 1],
+            capped_difference=capped.mean(axis=0), capped_low=capped_intervals[:, 0],
+            capped_high=capped_intervals[:, 1], wins_a=(differences > 0).sum(axis=0),
+            wins_b=(differences < 0).sum(axis=0),
+            wilcoxon_p=np.array([_p_value(differences[:, k]) for k in range(steps)])))
     return comparisons
-
-
-def _series(values: np.ndarray) -> str:
-    return " / ".join(f"{v:.2f}" for v in values)
 
 
 def _with_interval(value: float, low: float, high: float) -> str:
@@ -163,19 +164,19 @@ def _with_interval(value: float, low: float, high: float) -> str:
 
 
 def comparison_markdown(comparisons: list[Comparison], label_a: str, label_b: str) -> str:
-    """The comparison table: one row per (category, task)."""
-    lines = [f"A = {label_a}, B = {label_b}; NI after each action, mean over the paired states; "
-             "intervals: 95% bootstrap of the mean difference over states.", "",
-             f"| category | task | states | A ({label_a}) | B ({label_b}) | A - B after each | A - B after the last "
-             f"[95%] | capped at 1 [95%] | states won A / B | Wilcoxon p |",
+    """The comparison table: one row per (category, task, number of actions)."""
+    lines = [f"A = {label_a}, B = {label_b}: mean NI over the paired states after each number of actions; "
+             "[95% bootstrap interval of the mean difference over states].", "",
+             f"| category | task | states | actions | A ({label_a}) | B ({label_b}) | A - B [95%] | "
+             "capped at 1 [95%] | states won A / B | Wilcoxon p |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for c in comparisons:
-        p_value = "-" if math.isnan(c.wilcoxon_p) else f"{c.wilcoxon_p:.2f}"
-        lines.append(f"| {c.category} | {c.task} | {c.states} | {_series(c.mean_a)} | {_series(c.mean_b)} | "
-                     f"{' / '.join(f'{d:+.2f}' for d in c.difference)} | "
-                     f"{_with_interval(c.difference[-1], c.low[-1], c.high[-1])} | "
-                     f"{_with_interval(c.capped_difference, c.capped_low, c.capped_high)} | "
-                     f"{c.wins_a} / {c.wins_b} | {p_value} |")
+        for k in range(len(c.mean_a)):
+            p_value = "-" if math.isnan(c.wilcoxon_p[k]) else f"{c.wilcoxon_p[k]:.2f}"
+            lines.append(f"| {c.category} | {c.task} | {c.states} | {k + 1} | {c.mean_a[k]:.2f} | {c.mean_b[k]:.2f} | "
+                         f"{_with_interval(c.difference[k], c.low[k], c.high[k])} | "
+                         f"{_with_interval(c.capped_difference[k], c.capped_low[k], c.capped_high[k])} | "
+                         f"{c.wins_a[k]} / {c.wins_b[k]} | {p_value} |")
     return "\n".join(lines) + "\n"
 
 
