@@ -181,9 +181,14 @@ def test_the_results_name_what_planned_from_the_flags_or_the_shipped_table(tmp_p
         graph.start_planner(seed=0)
         return graph.planned_with
 
-    # the shipped table (planner.yaml): mujoco and area for the categories without perception
-    assert planned("Skirt") == "mujoco, 40, area" and planned("Dress") == "mujoco, 40, area"
+    # the shipped table (planner.yaml) is empty: XPBD, 500 and discs for every category (docs/planning.md)
+    assert planned("Skirt") == "xpbd, 500, discs" and planned("Dress") == "xpbd, 500, discs"
     assert planned("Shirt") == "xpbd, 500, discs" and planned("Skirt", task="canonicalization") == "xpbd, 500"
+    # a table given at run time replaces it
+    table = {"flattening_models": "Dress=mujoco:40:area, Skirt=mujoco:40"}
+    assert planned("Dress", planner_params=table) == "mujoco, 40, area"
+    assert planned("Skirt", planner_params=table) == "mujoco, 40, discs"
+    assert planned("Shirt", planner_params=table) == "xpbd, 500, discs"
     assert planned("Shirt", planner_params={"flattening_reward": "area"}) == "xpbd, 500, area"
     assert planned("Skirt", method="random") == "random, 1" and planned("Skirt", method="ceiling") == \
         "the simulator, 20, discs"
