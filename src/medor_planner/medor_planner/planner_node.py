@@ -176,6 +176,8 @@ class PlannerNode(Node):
                          for category, choice in category_models.items())
         self.get_logger().info(f"planning {values['task']} on {values['mesh_topic']} with "
                                f"{values['num_candidates']} candidates{chosen}"
+                               + (f", {values['outward_probability']:.0%} of the places pulled outward"
+                                  if values["outward_probability"] > 0 else "")
                                + (" (dry run)" if values["dry_run"] else ""))
 
     @staticmethod
