@@ -19,8 +19,8 @@ on, but not on 5 fresh Shirt states: docs/planning.md "Longer pulls"). Places ar
 workspace, which the executor would otherwise reject (redrawing them instead, up to 20 times, did
 not help: best of 30 simulated candidates on 5 Trousers states NI +0.26 against +0.29 clipped). A
 no-op (place = pick) is appended when ``include_noop``. ``outward_probability`` (0 by default, the
-paper's) turns that share of the place directions away from the cloth's centre (docs/planning.md
-"Outward pulls").
+paper's) turns that share of the place directions away from the cloth's centre (offered: docs/planning.md,
+"Outward pulls" in the section "Paired on fresh states").
 """
 
 from __future__ import annotations
