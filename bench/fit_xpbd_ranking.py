@@ -32,8 +32,9 @@ import yaml
 from scipy.stats import spearmanr
 from tqdm import tqdm
 
+from medor_core.atomic import write_atomically
 from medor_core.types import ClothMesh, RolloutRequest
-from medor_dynamics.calibrate import FITTED_FIELDS, SEARCH_SPACE, draw_params, load_calibration, write_atomically
+from medor_dynamics.calibrate import FITTED_FIELDS, SEARCH_SPACE, draw_params, load_calibration
 from medor_dynamics.predictor import RolloutPredictor, resolve_xpbd_params_file
 from medor_dynamics.xpbd import XpbdModel, XpbdParams
 from medor_planner.planner import FLATTENING_REWARDS, PlannerConfig, score

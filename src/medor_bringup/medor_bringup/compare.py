@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from medor_bringup.evaluation import METHODS, ResultsStore
+from medor_core.atomic import write_atomically
 
 #: The starts of two rows of one state agree to this (they are the same floats from the same file).
 _SAME_START_TOLERANCE = 1e-9
@@ -205,12 +206,6 @@ def plot_pairs(path: str | Path, pairs: list[PairedState], category: str, task: 
     os.replace(tmp, path)
 
 
-def _write_atomically(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="medor-compare", description=__doc__.split("\n\n")[0])
     parser.add_argument("--a", nargs="+", required=True, metavar="RUN", help="medor-eval output folders of set-up A")
@@ -252,7 +247,7 @@ def main(argv: list[str] | None = None) -> int:
     print(text, end="")
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
-        _write_atomically(args.out / "compare.md", text)
+        write_atomically(args.out / "compare.md", text)
         for c in comparisons:
             plot_pairs(args.out / f"compare_{c.category.lower()}_{c.task}.png", pairs, c.category, c.task,
                        label_a, label_b)

@@ -66,6 +66,7 @@ from medor_bringup.evaluation import (
     timing_markdown,
 )
 from medor_bringup.processes import NodeProcess, parse_node_params, start_node, stop_nodes
+from medor_core.atomic import write_atomically
 from medor_core.domain import claim_domain
 from medor_core.service_calls import call_until_answered
 from medor_sim_bridge.world import DEFAULT_BENDING_STIFFNESS
@@ -470,9 +471,7 @@ def write_outputs(out: Path, actions: int, missing: dict, bending_stiffness: flo
     table = table_markdown(rows, actions, missing, header="# medor-eval: normalized improvement (NI), mean ± std "
                                                           "over the test states; [the paper's Table 1]" + physics)
     table += "\n## Seconds (mean per episode and per decision)\n\n" + timing_markdown(rows)
-    tmp = out / ".table.md.tmp"
-    tmp.write_text(table)
-    os.replace(tmp, out / "table.md")
+    write_atomically(out / "table.md", table)
     for category in sorted({r["category"] for r in rows}):
         plot_ni(out / f"ni_{category.lower()}.png", rows, category, actions)
     return table

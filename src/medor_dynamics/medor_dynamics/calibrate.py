@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import time
 from pathlib import Path
 
@@ -35,6 +34,7 @@ import numpy as np
 import torch
 import yaml
 
+from medor_core.atomic import write_atomically
 from medor_dynamics.xpbd import XpbdParams
 
 #: Fitted fields and their search ranges: (low, high, "uniform" | "log" | "choice").
@@ -89,14 +89,6 @@ def load_calibration(path: str | Path) -> dict[str, XpbdParams]:
         table[category] = dataclasses.replace(defaults, **{name: type(getattr(defaults, name))(value)
                                                            for name, value in params.items()})
     return table
-
-
-def write_atomically(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file beside it (its directory made first)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def main(argv: list[str] | None = None) -> int:
