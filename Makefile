@@ -90,7 +90,7 @@ $(STAMPS)/packages: $(PKG_METADATA) $(STAMPS)/interfaces tools/install_share.py
 	$(PY) -c "import rclpy, medor_msgs.msg, medor_core.codecs, torch, open3d, pybullet, mujoco"
 	touch $@
 
-# The sim-in-the-loop demo: sim_node + dynamics_node (XPBD) + planner_node flatten a crumpled Shirt.
+# The sim-in-the-loop demo: sim_node + perception_node + dynamics_node (mujoco for Shirt, planner.yaml) + planner_node flatten a crumpled Shirt.
 demo: setup
 	$(VENV)/bin/medor-graph --category Shirt --seed 5 --actions 3 --out runs/demo
 

@@ -181,15 +181,17 @@ def test_the_results_name_what_planned_from_the_flags_or_the_shipped_table(tmp_p
         graph.start_planner(seed=0)
         return graph.planned_with
 
-    # the shipped table (planner.yaml) is empty: XPBD, 500 and discs for every category (docs/planning.md)
+    # the shipped table (planner.yaml): Shirt flattens with mujoco, 40 and area; the other categories,
+    # and canonicalization, with XPBD, 500 and discs (docs/planning.md)
+    assert planned("Shirt") == "mujoco, 40, area" and planned("Shirt", method="medor") == "mujoco, 40, area"
     assert planned("Skirt") == "xpbd, 500, discs" and planned("Dress") == "xpbd, 500, discs"
-    assert planned("Shirt") == "xpbd, 500, discs" and planned("Skirt", task="canonicalization") == "xpbd, 500"
+    assert planned("Trousers") == "xpbd, 500, discs" and planned("Shirt", task="canonicalization") == "xpbd, 500"
     # a table given at run time replaces it
     table = {"flattening_models": "Dress=mujoco:40:area, Skirt=mujoco:40"}
     assert planned("Dress", planner_params=table) == "mujoco, 40, area"
     assert planned("Skirt", planner_params=table) == "mujoco, 40, discs"
     assert planned("Shirt", planner_params=table) == "xpbd, 500, discs"
-    assert planned("Shirt", planner_params={"flattening_reward": "area"}) == "xpbd, 500, area"
+    assert planned("Trousers", planner_params={"flattening_reward": "area"}) == "xpbd, 500, area"
     assert planned("Skirt", method="random") == "random, 1" and planned("Skirt", method="ceiling") == \
         "the simulator, 20, discs"
     chosen = dict(category_models={"Skirt": "gnn"}, category_candidates={"Skirt": 300}, shipped_models=False)

@@ -9,11 +9,11 @@ planner_node:
     num_candidates: 500          # paper: 500 + a no-op (may change at run time)
     # per garment category its own dynamics model (dynamics_node's model or extra_models) and
     # candidates, for one task, and for flattening its reward: "CATEGORY=MODEL:CANDIDATES[:REWARD], ...";
-    # other categories: dynamics_node's model, num_candidates and flattening_reward. Shipped empty:
-    # on fresh test states "Dress=mujoco:40:area, Skirt=mujoco:40:area" was ahead after 2 actions
-    # but not after 3, at 7x the rollout time (docs/planning.md, "Paired on fresh states"); Shirt
-    # and Trousers plan perceived meshes, where mujoco does not rank; on Jumpsuit it was not ahead
-    flattening_models: ""
+    # other categories: dynamics_node's model, num_candidates and flattening_reward. Shirt: on 8
+    # fresh test states (Oracle) mujoco 0.53 against XPBD's 0.21 after 3 actions, +0.32 [+0.14,
+    # +0.51] paired (docs/planning.md, "Shirt plans with mujoco"). Dress, Skirt: ahead after 2
+    # actions but not after 3 ("Paired on fresh states"); Trousers, Jumpsuit: XPBD was ahead
+    flattening_models: "Shirt=mujoco:40:area"
     canonicalization_models: ""
     seed: 0
     include_noop: true           # the paper adds a no-op; the Random baseline does not
