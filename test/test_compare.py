@@ -80,7 +80,10 @@ def test_the_command_pools_run_pairs_and_writes_the_table_and_plot(tmp_path, cap
     printed = capsys.readouterr().out
     assert "| Skirt | flattening | 4 | 1 | 0.25 | 0.10 | +0.15 [+0.10, +0.20] |" in printed
     assert "| Skirt | flattening | 4 | 2 | 0.50 | 0.35 | +0.15 [-0.10, +0.40] |" in printed
-    assert (out / "compare.md").read_text() == printed
+    written = (out / "compare.md").read_text()
+    assert written.startswith(printed)  # then every state's rows, named by run and state
+    assert f"| Skirt | flattening | {a2} state 1 | 0.20 / 0.40 | 0.10 / 0.50 | -0.10 |" in written
+    assert written.count("| Skirt | flattening | ") == 2 + 4
     assert (out / "compare_skirt_flattening.png").stat().st_size > 0
 
 

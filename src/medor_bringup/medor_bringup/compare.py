@@ -15,8 +15,9 @@ after each number of actions:
 - how many states each side won, and the Wilcoxon signed-rank p-value (``scipy.stats.wilcoxon``)
   of the differences.
 
-Outputs: Markdown on stdout (and ``<out>/compare.md``), and with ``--out`` a plot per category and
-task of every state's NI after the last action, A against B (``<out>/compare_<category>_<task>.png``).
+Outputs: that table as Markdown on stdout; with ``--out`` also ``<out>/compare.md`` (the table, then
+every paired state's NI after each action, named by run and state) and a plot per category and task
+of every state's NI after the last action, A against B (``<out>/compare_<category>_<task>.png``).
 
     medor-compare --a runs/s23-shipped runs/s25-shipped --b runs/s23-xpbd runs/s25-xpbd \\
         --labels shipped xpbd --out runs/compare-skirt
@@ -181,15 +182,26 @@ def comparison_markdown(comparisons: list[Comparison], label_a: str, label_b: st
     return "\n".join(lines) + "\n"
 
 
-def plot_pairs(path: str | Path, pairs: list[PairedState], category: str, task: str, label_a: str,
-               label_b: str) -> None:
-    """Every state's NI after the last action, A against B, with the diagonal (written atomically)."""
+def states_markdown(pairs: list[PairedState], label_a: str, label_b: str) -> str:
+    """Every paired state's NI after each action, A and B, and A - B after the last: the rows behind
+    the comparison table (``PairedState.label`` names the run and state)."""
+    lines = [f"| category | task | state | A ({label_a}) NI after each action | B ({label_b}) | A - B after the last |",
+             "|---|---|---|---|---|---|"]
+    for p in pairs:
+        lines.append(f"| {p.category} | {p.task} | {p.label} | {' / '.join(f'{v:.2f}' for v in p.ni_a)} | "
+                     f"{' / '.join(f'{v:.2f}' for v in p.ni_b)} | {p.ni_a[-1] - p.ni_b[-1]:+.2f} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_pairs(path: str | Path, group: list[PairedState], label_a: str, label_b: str) -> None:
+    """Every state's NI after the last action, A against B, with the diagonal (written atomically).
+    ``group``: the pairs of one (category, task)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    group = [p for p in pairs if (p.category, p.task) == (category, task)]
+    category, task = group[0].category, group[0].task
     a = np.array([p.ni_a[-1] for p in group])
     b = np.array([p.ni_b[-1] for p in group])
     low, high = min(a.min(), b.min(), 0.0) - 0.05, max(a.max(), b.max(), 1.0) + 0.05
@@ -247,10 +259,10 @@ def main(argv: list[str] | None = None) -> int:
     print(text, end="")
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
-        write_atomically(args.out / "compare.md", text)
+        write_atomically(args.out / "compare.md", f"{text}\nPer state:\n\n{states_markdown(pairs, label_a, label_b)}")
         for c in comparisons:
-            plot_pairs(args.out / f"compare_{c.category.lower()}_{c.task}.png", pairs, c.category, c.task,
-                       label_a, label_b)
+            group = [p for p in pairs if (p.category, p.task) == (c.category, c.task)]
+            plot_pairs(args.out / f"compare_{c.category.lower()}_{c.task}.png", group, label_a, label_b)
     return 0
 
 
