@@ -11,7 +11,8 @@ planner_node:
     # candidates, for one task, and for flattening its reward: "CATEGORY=MODEL:CANDIDATES[:REWARD], ...";
     # other categories: dynamics_node's model, num_candidates and flattening_reward. Shirt: on 8
     # fresh test states (Oracle) mujoco 0.53 against XPBD's 0.21 after 3 actions, +0.32 [+0.14,
-    # +0.51] paired (docs/planning.md, "Shirt plans with mujoco"). Dress, Skirt: ahead after 2
+    # +0.51] paired; from MEDOR's perceived meshes level, at 5-7x XPBD's rollout time (docs/planning.md,
+    # "Shirt plans with mujoco"). Dress, Skirt: ahead after 2
     # actions but not after 3 ("Paired on fresh states"); Trousers, Jumpsuit: XPBD was ahead
     flattening_models: "Shirt=mujoco:40:area"
     canonicalization_models: ""
