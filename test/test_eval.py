@@ -192,6 +192,9 @@ def test_the_results_name_what_planned_from_the_flags_or_the_shipped_table(tmp_p
     assert planned("Skirt", planner_params=table) == "mujoco, 40, discs"
     assert planned("Shirt", planner_params=table) == "xpbd, 500, discs"
     assert planned("Trousers", planner_params={"flattening_reward": "area"}) == "xpbd, 500, area"
+    assert planned("Dress", planner_params={"flattening_models": "Dress=xpbd:500:outward=1"}) == \
+        "xpbd, 500, discs, 100% outward"
+    assert planned("Trousers", planner_params={"outward_probability": 0.5}) == "xpbd, 500, discs, 50% outward"
     assert planned("Skirt", method="random") == "random, 1" and planned("Skirt", method="ceiling") == \
         "the simulator, 20, discs"
     chosen = dict(category_models={"Skirt": "gnn"}, category_candidates={"Skirt": 300}, shipped_models=False)

@@ -221,6 +221,28 @@ def test_model_choices_parse_per_category_and_a_bad_entry_names_the_field_and_en
         "Skirt": ModelChoice("mujoco", 40, "area"), "Shirt": ModelChoice("xpbd", 500, "discs")}
     with pytest.raises(ValueError, match="canonicalization_models: entry 'Skirt=mujoco:40:area': .*flattening only"):
         parse_model_choices("Skirt=mujoco:40:area", "canonicalization_models", rewards=False)
+    # a category's own share of outward pulls, after the reward or alone, in either table
+    assert parse_model_choices("Shirt=mujoco:40:area:outward=1, Trousers=xpbd:500:outward=0.5", "flattening_models") == {
+        "Shirt": ModelChoice("mujoco", 40, "area", 1.0), "Trousers": ModelChoice("xpbd", 500, "", 0.5)}
+    assert parse_model_choices("Shirt=xpbd:500:outward=0.25", "canonicalization_models", rewards=False) == {
+        "Shirt": ModelChoice("xpbd", 500, "", 0.25)}
+    for text, says in [("Shirt=mujoco:40:outward=2", "outward '2' is not a number in [0, 1]"),
+                       ("Shirt=mujoco:40:outward=lots", "outward 'lots' is not a number in [0, 1]"),
+                       ("Shirt=mujoco:40:area:discs", "reward 'discs' is not one of discs, area (given once)")]:
+        with pytest.raises(ValueError, match="flattening_models") as error:
+            parse_model_choices(text, "flattening_models")
+        assert says in str(error.value), (text, str(error.value))
+
+
+def test_a_category_with_its_own_outward_share_samples_with_it_and_others_with_the_sampler():
+    from medor_planner.planner import ModelChoice
+
+    config = PlannerConfig(sampler=SamplerConfig(num_candidates=500, outward_probability=0.0),
+                           category_models={"Shirt": ModelChoice("mujoco", 40, "area", 1.0),
+                                            "Dress": ModelChoice("xpbd", 30)})
+    assert (config.sampler_for("Shirt").num_candidates, config.sampler_for("Shirt").outward_probability) == (40, 1.0)
+    assert (config.sampler_for("Dress").num_candidates, config.sampler_for("Dress").outward_probability) == (30, 0.0)
+    assert config.sampler_for("Trousers") == config.sampler
 
 
 def test_a_category_with_its_own_reward_is_scored_with_it_and_others_with_the_task_reward():

@@ -242,7 +242,8 @@ def test_a_category_with_its_own_model_is_rolled_out_by_that_model_of_dynamics_n
     feeder.sheet = dataclasses.replace(feeder.sheet, category="Shirt")
     feeder.publish_mesh()
     dynamics = start_node("dynamics_node", {"extra_models": "mujoco"}, tmp_path)
-    planner = start_planner({"flattening_models": "Shirt=mujoco:3:area", "outward_probability": 0.5, "dry_run": True})
+    planner = start_planner({"flattening_models": "Shirt=mujoco:3:area, Dress=xpbd:20:outward=1",
+                             "outward_probability": 0.5, "dry_run": True})
     try:
         spin_until(feeder.executor, lambda: feeder.decisions or planner.poll() is not None, 120.0)
     finally:
@@ -251,6 +252,7 @@ def test_a_category_with_its_own_model_is_rolled_out_by_that_model_of_dynamics_n
     assert feeder.decisions and feeder.decisions[0].num_candidates == 3 + 1, output  # + the no-op
     assert "Shirt: mujoco with 3 and the area reward" in output, output
     assert "50% of the places pulled outward" in output, output
+    assert "Dress: xpbd with 20, 100% of its places pulled outward" in output, output
     assert "4 candidates rolled out with mujoco" in output and "(area reward)" in output, output
     assert "predicted 4 rollouts with mujoco" in dynamics.tail(), dynamics.tail()
 

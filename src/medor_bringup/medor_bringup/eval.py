@@ -321,8 +321,9 @@ class Graph:
 
 def planned_with(category: str, task: str, method: str, planner_params: dict, settings: EvalSettings) -> str:
     """What planner_node started with ``planner_params`` (over its installed planner.yaml) plans the
-    category with: "MODEL, CANDIDATES" and for flattening ", REWARD", e.g. "mujoco, 40, area"; the
-    results name it, since the shipped per-category table may choose."""
+    category with: "MODEL, CANDIDATES", for flattening ", REWARD", and ", P% outward" when its places
+    are pulled outward, e.g. "mujoco, 40, area"; the results name it, since the shipped per-category
+    table may choose."""
     import yaml
 
     from medor_core.paths import package_config
@@ -334,7 +335,9 @@ def planned_with(category: str, task: str, method: str, planner_params: dict, se
     values = {**shipped, **planner_params}
     table = str(values.get(f"{task}_models") or "").strip('"')
     # the planner's own per-category lookups (model_for, sampler_for, reward_for), not a copy of them
-    planner = PlannerConfig(task=task, sampler=SamplerConfig(num_candidates=int(values["num_candidates"])),
+    sampler = SamplerConfig(num_candidates=int(values["num_candidates"]),
+                            outward_probability=float(values.get("outward_probability", 0.0)))
+    planner = PlannerConfig(task=task, sampler=sampler,
                             flattening_reward=str(values["flattening_reward"]),
                             category_models=parse_model_choices(table, f"{task}_models", rewards=task == "flattening"))
     if method == "ceiling":
@@ -345,7 +348,9 @@ def planned_with(category: str, task: str, method: str, planner_params: dict, se
         model = planner.model_for(category) or str(settings.dynamics_params.get("model", settings.model_for(category)))
     candidates = planner.sampler_for(category).num_candidates
     reward = planner.reward_for(category)
-    return f"{model}, {candidates}" + (f", {reward}" if task == "flattening" and method != "random" else "")
+    outward = planner.sampler_for(category).outward_probability
+    return (f"{model}, {candidates}" + (f", {reward}" if task == "flattening" and method != "random" else "")
+            + (f", {outward:.0%} outward" if outward > 0 and method != "random" else ""))
 
 
 def run_episode(watcher: Watcher, graph: Graph, episode: Episode, state, out: Path) -> EpisodeResult:

@@ -41,29 +41,33 @@ GOAL_HEIGHT_M = 0.003  # pressed-flat goal vertices rest this high (half the clo
 
 @dataclass(frozen=True)
 class ModelChoice:
-    """The dynamics model (one of ``DYNAMICS_MODELS``) and the candidates per decision for a category, and
-    its flattening reward (one of ``FLATTENING_REWARDS``; "" = ``PlannerConfig.flattening_reward``)."""
+    """The dynamics model (one of ``DYNAMICS_MODELS``) and the candidates per decision for a category, its
+    flattening reward (one of ``FLATTENING_REWARDS``; "" = ``PlannerConfig.flattening_reward``) and the
+    share of its places pulled outward (``SamplerConfig.outward_probability``; None = the sampler's)."""
 
     model: str
     candidates: int
     reward: str = ""
+    outward_probability: float | None = None
 
 
 def parse_model_choices(text: str, field_name: str, rewards: bool = True) -> dict[str, ModelChoice]:
-    """``"Skirt=mujoco:40:area, Shirt=xpbd:500"`` (comma-separated ``CATEGORY=MODEL:CANDIDATES[:REWARD]``;
-    "" = none) as {category: ModelChoice}. REWARD (one of ``FLATTENING_REWARDS``) is allowed only with
-    ``rewards`` (the flattening table: a model that ranks is planned with ``area``, one that does not
-    with ``discs``, docs/planning.md). Raises ValueError naming ``field_name`` and the bad entry. (A string
-    rather than a string array: ROS 2 cannot type an empty array given in a parameters file.)"""
-    form = "CATEGORY=MODEL:CANDIDATES" + ("[:REWARD]" if rewards else "")
+    """``"Shirt=mujoco:40:area:outward=1, Trousers=xpbd:500"`` (comma-separated
+    ``CATEGORY=MODEL:CANDIDATES[:REWARD][:outward=P]``; "" = none) as {category: ModelChoice}. REWARD
+    (one of ``FLATTENING_REWARDS``) is allowed only with ``rewards`` (the flattening table: a model that
+    ranks is planned with ``area``, one that does not with ``discs``, docs/planning.md); ``outward=P``
+    (P in [0, 1]) pulls that share of the category's places away from the cloth's centre. Raises
+    ValueError naming ``field_name`` and the bad entry. (A string rather than a string array: ROS 2
+    cannot type an empty array given in a parameters file.)"""
+    form = "CATEGORY=MODEL:CANDIDATES" + ("[:REWARD]" if rewards else "") + "[:outward=P]"
     choices = {}
     for entry in (item.strip() for item in text.split(",")):
         if not entry:
             continue
         category, _, rest = entry.partition("=")
         model, _, rest = rest.partition(":")
-        count, has_reward, reward = rest.partition(":")
-        category, model, count, reward = category.strip(), model.strip(), count.strip(), reward.strip()
+        count, has_options, rest = rest.partition(":")
+        category, model, count = category.strip(), model.strip(), count.strip()
         if category not in CATEGORIES:
             raise ValueError(f"{field_name}: entry {entry!r}: expected {form}, CATEGORY one of "
                              f"{', '.join(CATEGORIES)}")
@@ -71,14 +75,26 @@ def parse_model_choices(text: str, field_name: str, rewards: bool = True) -> dic
             raise ValueError(f"{field_name}: entry {entry!r}: model {model!r} is not one of {', '.join(DYNAMICS_MODELS)}")
         if not count.isdigit() or not 1 <= int(count) <= 4096:
             raise ValueError(f"{field_name}: entry {entry!r}: candidates {count!r} is not a number in [1, 4096]")
-        if has_reward and not rewards:
-            raise ValueError(f"{field_name}: entry {entry!r}: expected {form} (a reward is chosen for flattening only)")
-        if has_reward and reward not in FLATTENING_REWARDS:
-            raise ValueError(f"{field_name}: entry {entry!r}: reward {reward!r} is not one of "
-                             f"{', '.join(FLATTENING_REWARDS)}")
+        reward, outward = "", None
+        for option in (part.strip() for part in rest.split(":")) if has_options else ():
+            if option.startswith("outward="):
+                value = option.removeprefix("outward=").strip()
+                try:
+                    outward = float(value)
+                except ValueError:
+                    outward = -1.0
+                if not 0.0 <= outward <= 1.0:
+                    raise ValueError(f"{field_name}: entry {entry!r}: outward {value!r} is not a number in [0, 1]")
+            elif not rewards:
+                raise ValueError(f"{field_name}: entry {entry!r}: expected {form} (a reward is chosen for flattening only)")
+            elif option not in FLATTENING_REWARDS or reward:
+                raise ValueError(f"{field_name}: entry {entry!r}: reward {option!r} is not one of "
+                                 f"{', '.join(FLATTENING_REWARDS)}" + (" (given once)" if reward else ""))
+            else:
+                reward = option
         if category in choices:
             raise ValueError(f"{field_name}: {category} is named twice")
-        choices[category] = ModelChoice(model, int(count), reward)
+        choices[category] = ModelChoice(model, int(count), reward, outward)
     return choices
 
 
@@ -98,7 +114,10 @@ class PlannerConfig:
 
     def sampler_for(self, category: str) -> SamplerConfig:
         choice = self.category_models.get(category)
-        return self.sampler if choice is None else replace(self.sampler, num_candidates=choice.candidates)
+        if choice is None:
+            return self.sampler
+        outward = self.sampler.outward_probability if choice.outward_probability is None else choice.outward_probability
+        return replace(self.sampler, num_candidates=choice.candidates, outward_probability=outward)
 
     def model_for(self, category: str) -> str:
         """The dynamics model to ask for ("" = the service's default)."""

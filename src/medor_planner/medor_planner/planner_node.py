@@ -76,11 +76,12 @@ PARAMETERS = [
     ParameterSpec("task", "flattening", "flattening or canonicalization", choices=TASKS),
     ParameterSpec("num_candidates", 500, "sampled actions per decision (paper: 500), plus a no-op", low=1, high=4096,
                   read_only=False),
-    ParameterSpec("flattening_models", "", "flattening: CATEGORY=MODEL:CANDIDATES[:REWARD] entries, comma-separated "
-                  "(e.g. Skirt=mujoco:40:area): that category's meshes are rolled out with that dynamics model "
-                  "(dynamics_node's model or extra_models) and that many candidates, and scored with that reward "
-                  "(default flattening_reward); other categories: dynamics_node's model, num_candidates and "
-                  "flattening_reward"),
+    ParameterSpec("flattening_models", "", "flattening: CATEGORY=MODEL:CANDIDATES[:REWARD][:outward=P] entries, "
+                  "comma-separated (e.g. Skirt=mujoco:40:area): that category's meshes are rolled out with that "
+                  "dynamics model (dynamics_node's model or extra_models) and that many candidates, scored with "
+                  "that reward (default flattening_reward), and that share of its places pulled outward (default "
+                  "outward_probability); other categories: dynamics_node's model, num_candidates, "
+                  "flattening_reward and outward_probability"),
     ParameterSpec("canonicalization_models", "", "canonicalization: as flattening_models, without a reward"),
     ParameterSpec("seed", 0, "seed of the action sampler", low=0, high=2**32 - 1),
     ParameterSpec("flattening_reward", "discs", "flattening reward: discs (paper: a disc per vertex) or area (the "
@@ -173,6 +174,8 @@ class PlannerNode(Node):
         self.add_post_set_parameters_callback(self.on_parameters_set)
         chosen = "".join(f", {category}: {choice.model} with {choice.candidates}"
                          + (f" and the {choice.reward} reward" if choice.reward else "")
+                         + (f", {choice.outward_probability:.0%} of its places pulled outward"
+                            if choice.outward_probability is not None else "")
                          for category, choice in category_models.items())
         self.get_logger().info(f"planning {values['task']} on {values['mesh_topic']} with "
                                f"{values['num_candidates']} candidates{chosen}"
