@@ -6,8 +6,8 @@ service (planner_node) or the rollout engine in-process. Canonicalization goals 
 the mesh's rest (canonical) pose: rotated by each symmetry yaw, laid front up and pressed flat onto
 the table (the reference code drops them in the dynamics model at 10 g; pressing flat is the limit
 of that drop, without its cost). ``PlannerConfig.category_models`` gives a garment category its own
-dynamics model and candidate count, and for flattening its reward (``parse_model_choices``:
-planner_node's ``flattening_models``).
+dynamics model and candidate count, for flattening its reward, and its share of outward pulls
+(``parse_model_choices``: planner_node's ``flattening_models``).
 """
 
 from __future__ import annotations
