@@ -9,12 +9,12 @@ planner_node:
     num_candidates: 500          # paper: 500 + a no-op (may change at run time)
     # per garment category its own dynamics model (dynamics_node's model or extra_models) and
     # candidates, for one task, for flattening its reward, and its share of outward pulls:
-    # "CATEGORY=MODEL:CANDIDATES[:REWARD][:outward=P], ...";
-    # other categories: dynamics_node's model, num_candidates and flattening_reward. Shirt: on 8
-    # fresh test states (Oracle) mujoco 0.53 against XPBD's 0.21 after 3 actions, +0.32 [+0.14,
-    # +0.51] paired; from MEDOR's perceived meshes level, at 5-7x XPBD's rollout time (docs/planning.md,
-    # "Shirt plans with mujoco"). Dress, Skirt: ahead after 2
-    # actions but not after 3 ("Paired on fresh states"); Trousers, Jumpsuit: XPBD was ahead
+    # "CATEGORY=MODEL:CANDIDATES[:REWARD][:outward=P], ..."; other categories: dynamics_node's
+    # model, num_candidates, flattening_reward and outward_probability. Shirt: on 8 fresh test
+    # states (Oracle) mujoco 0.53 against XPBD's 0.21 after 3 actions, +0.32 [+0.14, +0.51] paired;
+    # from MEDOR's perceived meshes level, at 5-7x XPBD's rollout time (docs/planning.md, "Shirt
+    # plans with mujoco"). Dress, Skirt: ahead after 2 actions but not after 3 ("Paired on fresh
+    # states"); Trousers, Jumpsuit: XPBD was ahead
     flattening_models: "Shirt=mujoco:40:area"
     canonicalization_models: ""
     seed: 0
