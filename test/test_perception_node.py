@@ -4,8 +4,10 @@ logged reason and no mesh, and the node goes on; a bad checkpoint stops it at st
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
+import threading
 
 import numpy as np
 import pytest
@@ -70,6 +72,9 @@ def test_perception_node_meshes_a_depth_frame_and_survives_malformed_ones(ros_co
     info_pub = node.create_publisher(CameraInfo, topics.CAMERA_INFO_TOPIC, qos.LATCHED_STATE_QOS)
     pose_pub = node.create_publisher(TransformStamped, topics.CAMERA_POSE_TOPIC, qos.LATCHED_STATE_QOS)
     process = subprocess.Popen(node_command(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    printed: list[str] = []  # the node's log as it comes, read by a thread, so a test can wait for a line
+    reader = threading.Thread(target=lambda: printed.extend(iter(process.stdout.readline, "")), daemon=True)
+    reader.start()
     try:
         assert spin_until(executor, lambda: image_pub.get_subscription_count() > 0 or process.poll() is not None,
                           60.0), stop_process(process)
@@ -84,13 +89,21 @@ def test_perception_node_meshes_a_depth_frame_and_survives_malformed_ones(ros_co
             image_pub.publish(image)
             spin_until(executor, lambda: False, 1.5)  # one frame at a time: none replaces another
 
+        def send_until_dropped(reason: str, depth_frame: DepthFrame, mutate=None) -> None:
+            """Send a malformed frame until the node logs why it dropped it: the depth topic keeps one
+            frame, so a frame the node had not taken yet is replaced by the next one unseen."""
+            for _ in range(5):
+                send(depth_frame, mutate=mutate)
+                if spin_until(executor, lambda: reason in "".join(printed) or process.poll() is not None, 5.0):
+                    return
+
         table = DepthFrame(np.full_like(frame.depth, 0.65), camera.intrinsics, stamp_ns=2)
         nothing = DepthFrame(np.full_like(frame.depth, np.nan), camera.intrinsics, stamp_ns=3)
-        send(table)  # no cloth
+        send_until_dropped("no cloth", table)
         send(nothing)  # all NaN
-        send(frame, mutate=lambda image: setattr(image, "encoding", "rgb8"))  # not depth
-        send(frame, mutate=lambda image: setattr(image, "width", 100))  # size differs from CameraInfo
-        send(frame, mutate=lambda image: setattr(image, "data", bytes(10)))  # truncated
+        send_until_dropped("encoding: 'rgb8'", frame, mutate=lambda image: setattr(image, "encoding", "rgb8"))
+        send_until_dropped("differs from CameraInfo", frame, mutate=lambda image: setattr(image, "width", 100))
+        send_until_dropped("data: expected", frame, mutate=lambda image: setattr(image, "data", bytes(10)))
         assert process.poll() is None and not meshes, stop_process(process)
 
         millimetres = DepthFrame(frame.depth, frame.intrinsics, stamp_ns=frame.stamp_ns)
@@ -98,7 +111,15 @@ def test_perception_node_meshes_a_depth_frame_and_survives_malformed_ones(ros_co
         assert spin_until(executor, lambda: (meshes and raws and markers) or process.poll() is not None, 120.0), \
             stop_process(process)
     finally:
-        output = stop_process(process)
+        if process.poll() is None:  # stopped here, not by stop_process: the reader thread owns the pipe
+            process.send_signal(signal.SIGINT)
+        try:
+            process.wait(timeout=15.0)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+        reader.join(timeout=10.0)
+        output = "".join(printed)
         executor.shutdown()
         node.destroy_node()
     mesh = codecs.cloth_mesh_from_msg(meshes[-1])
