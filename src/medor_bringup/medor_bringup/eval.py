@@ -346,9 +346,9 @@ def planned_with(category: str, task: str, method: str, planner_params: dict, se
         model = "random"
     else:
         model = planner.model_for(category) or str(settings.dynamics_params.get("model", settings.model_for(category)))
-    candidates = planner.sampler_for(category).num_candidates
+    sampler = planner.sampler_for(category)
+    candidates, outward = sampler.num_candidates, sampler.outward_probability
     reward = planner.reward_for(category)
-    outward = planner.sampler_for(category).outward_probability
     return (f"{model}, {candidates}" + (f", {reward}" if task == "flattening" and method != "random" else "")
             + (f", {outward:.0%} outward" if outward > 0 and method != "random" else ""))
 
