@@ -62,13 +62,15 @@ def call_until_answered(executor, client, make_request, timeout: float = 60.0, a
     return call(executor, client, make_request, max(0.0, deadline - time.monotonic()), attempt_s)
 
 
-def stop_process(process: subprocess.Popen, grace_s: float = 15.0) -> str:
-    """Stop a node process with SIGINT (SIGKILL after ``grace_s``); returns what it printed, if piped."""
+def stop_process(process: subprocess.Popen, grace_s: float = 15.0, read: bool = True) -> str:
+    """Stop a node process with SIGINT (SIGKILL after ``grace_s``); returns what it printed, if piped
+    and ``read`` (False: a test's own reader thread owns the pipe; only wait for the exit)."""
     if process.poll() is None:
         process.send_signal(signal.SIGINT)
+    finish = process.communicate if read else process.wait
     try:
-        output = process.communicate(timeout=grace_s)[0]
+        output = finish(timeout=grace_s)
     except subprocess.TimeoutExpired:
         process.kill()
-        output = process.communicate()[0]
-    return output or ""
+        output = finish()
+    return (output[0] or "") if read else ""

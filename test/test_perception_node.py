@@ -4,7 +4,6 @@ logged reason and no mesh, and the node goes on; a bad checkpoint stops it at st
 
 from __future__ import annotations
 
-import signal
 import subprocess
 import sys
 import threading
@@ -75,9 +74,16 @@ def test_perception_node_meshes_a_depth_frame_and_survives_malformed_ones(ros_co
     printed: list[str] = []  # the node's log as it comes, read by a thread, so a test can wait for a line
     reader = threading.Thread(target=lambda: printed.extend(iter(process.stdout.readline, "")), daemon=True)
     reader.start()
+
+    def stopped() -> str:
+        """Stop the node and return its log (the reader thread owns the pipe)."""
+        stop_process(process, read=False)
+        reader.join(timeout=10.0)
+        return "".join(printed)
+
     try:
         assert spin_until(executor, lambda: image_pub.get_subscription_count() > 0 or process.poll() is not None,
-                          60.0), stop_process(process)
+                          60.0), stopped()
         pose_pub.publish(codecs.camera_pose_to_msg(CameraPose(camera.world_from_camera)))
 
         def send(depth_frame: DepthFrame, encoding: str = "32FC1", mutate=None, info=None) -> None:
@@ -104,22 +110,14 @@ def test_perception_node_meshes_a_depth_frame_and_survives_malformed_ones(ros_co
         send_until_dropped("encoding: 'rgb8'", frame, mutate=lambda image: setattr(image, "encoding", "rgb8"))
         send_until_dropped("differs from CameraInfo", frame, mutate=lambda image: setattr(image, "width", 100))
         send_until_dropped("data: expected", frame, mutate=lambda image: setattr(image, "data", bytes(10)))
-        assert process.poll() is None and not meshes, stop_process(process)
+        assert process.poll() is None and not meshes, stopped()
 
         millimetres = DepthFrame(frame.depth, frame.intrinsics, stamp_ns=frame.stamp_ns)
         send(millimetres, encoding="16UC1")
         assert spin_until(executor, lambda: (meshes and raws and markers) or process.poll() is not None, 120.0), \
-            stop_process(process)
+            stopped()
     finally:
-        if process.poll() is None:  # stopped here, not by stop_process: the reader thread owns the pipe
-            process.send_signal(signal.SIGINT)
-        try:
-            process.wait(timeout=15.0)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-        reader.join(timeout=10.0)
-        output = "".join(printed)
+        output = stopped()
         executor.shutdown()
         node.destroy_node()
     mesh = codecs.cloth_mesh_from_msg(meshes[-1])
