@@ -174,6 +174,8 @@ def main() -> None:
     parser.add_argument("--outward", type=float, default=SamplerConfig.outward_probability, metavar="P",
                         help="the sampler's outward_probability: that share of places pulled away from the "
                         "cloth's centre")
+    parser.add_argument("--folds", type=float, default=SamplerConfig.fold_probability, metavar="P",
+                        help="share of picks at fold edges, pulled across them (SamplerConfig.fold_probability)")
     parser.add_argument("--mujoco", nargs="*", default=[], metavar="NAME=VALUE")
     parser.add_argument("--regenerate", action="store_true", help="make the test states again under the overrides")
     parser.add_argument("--xpbd", metavar="PARAMS_FILE", help="also score XPBD's predictions of the candidates "
@@ -228,7 +230,7 @@ def main() -> None:
         for strategy in args.pick_strategies:
             sampler = SamplerConfig(num_candidates=args.candidates, include_noop=False, pick_strategy=strategy,
                                     distance_range=tuple(args.distance), vertical_range=tuple(args.vertical),
-                                    outward_probability=args.outward)
+                                    outward_probability=args.outward, fold_probability=args.folds)
             for index in args.indices:
                 rng = np.random.default_rng([args.seed, index])
                 # the drift depends on the start state only: measured with the first strategy's candidates

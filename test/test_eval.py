@@ -195,6 +195,11 @@ def test_the_results_name_what_planned_from_the_flags_or_the_shipped_table(tmp_p
     assert planned("Dress", planner_params={"flattening_models": "Dress=xpbd:500:outward=1"}) == \
         "xpbd, 500, discs, 100% outward"
     assert planned("Trousers", planner_params={"outward_probability": 0.5}) == "xpbd, 500, discs, 50% outward"
+    assert planned("Dress", planner_params={"flattening_models": "Dress=xpbd:500:folds=0.5"}) == \
+        "xpbd, 500, discs, 50% at folds"
+    assert planned("Trousers", planner_params={"fold_probability": 1.0}) == "xpbd, 500, discs, 100% at folds"
+    # Random's one candidate follows the global shares (its table is cleared)
+    assert planned("Trousers", method="random", planner_params={"fold_probability": 1.0}) == "random, 1, 100% at folds"
     assert planned("Skirt", method="random") == "random, 1" and planned("Skirt", method="ceiling") == \
         "the simulator, 20, discs"
     chosen = dict(category_models={"Skirt": "gnn"}, category_candidates={"Skirt": 300}, shipped_models=False)

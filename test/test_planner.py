@@ -118,6 +118,78 @@ def test_outward_pulls_head_away_from_the_centre_with_the_same_lengths_and_lifts
     assert outward_share.mean() == pytest.approx(0.75, abs=0.1)  # half outward, half of the rest by chance
 
 
+def test_fold_edge_pixels_lie_on_the_upper_side_of_a_layer_edge_and_point_across_it():
+    from medor_core.corners import fold_edge_pixels
+
+    mask = np.ones((40, 40), bool)
+    depth = np.full((40, 40), 0.650)
+    depth[10:30, 10:20] = 0.635  # a layer 15 mm above the cloth, its free edges at rows 10, 29 and columns 10, 19
+    depth[:, 30:] += np.linspace(0.0, 0.02, 10)  # a wrinkle sloping 2 mm a pixel: no fold edge
+    pixels, towards = fold_edge_pixels(mask, depth)
+    upper = (pixels[:, 0] >= 10) & (pixels[:, 0] < 30) & (pixels[:, 1] >= 10) & (pixels[:, 1] < 20)
+    assert len(pixels) and upper.all(), "only the layer's pixels near its edges"
+    near_edge = np.minimum.reduce([pixels[:, 0] - 10, 29 - pixels[:, 0], pixels[:, 1] - 10, 19 - pixels[:, 1]])
+    assert near_edge.max() <= 2
+    right = (pixels[:, 1] == 19) & (pixels[:, 0] > 14) & (pixels[:, 0] < 25)
+    np.testing.assert_allclose(towards[right], [[0.0, 1.0]] * right.sum(), atol=1e-9)  # down off the right edge
+    np.testing.assert_allclose(np.linalg.norm(towards, axis=1), 1.0)
+    border = np.zeros_like(mask)
+    border[2:-2, 2:-2] = True  # the silhouette's own outline is no fold edge
+    assert not len(fold_edge_pixels(border, np.where(border, 0.65, np.nan))[0])
+
+
+def flap_sheet() -> tuple[ClothMesh, np.ndarray]:
+    """A 20 x 16 cm sheet (1 cm grid) whose right 6 cm are folded over onto it 12 mm up, and the
+    (V,) bool flap vertices; the flap's free edge lies at x = -0.02, its fold line at x = +0.04."""
+    coords_x, coords_y = np.linspace(-0.10, 0.10, 21), np.linspace(-0.08, 0.08, 17)
+    x, y = np.meshgrid(coords_x, coords_y)
+    positions = np.column_stack([x.ravel(), y.ravel(), np.full(x.size, 0.003)])
+    index = np.arange(x.size).reshape(x.shape)
+    a, b, c, d = index[:-1, :-1].ravel(), index[:-1, 1:].ravel(), index[1:, :-1].ravel(), index[1:, 1:].ravel()
+    faces = np.concatenate([np.stack([a, b, d], 1), np.stack([a, d, c], 1)])
+    flap = positions[:, 0] > 0.04 + 1e-9
+    positions[flap, 0] = 0.08 - positions[flap, 0]
+    positions[flap, 2] += 0.012
+    return ClothMesh(positions=positions, faces=faces), flap
+
+
+def test_fold_picks_take_the_free_edge_of_a_flap_and_pull_it_back_over_its_fold_line():
+    mesh, flap = flap_sheet()
+    config = SamplerConfig(num_candidates=300, include_noop=False, fold_probability=1.0, fold_spread_deg=30.0)
+    candidates = sample_actions(mesh, CAMERA, np.random.default_rng(2), config)
+    assert flap[candidates.pick_vertices].all(), "picks on the upper layer"
+    assert (np.abs(candidates.picks[:, 0] + 0.02) <= 0.011).all(), "at the flap's free edge"
+    moves = (candidates.places - candidates.picks)[:, :2]
+    cosine = moves[:, 0] / np.linalg.norm(moves, axis=1)
+    assert (cosine >= np.cos(np.deg2rad(30.0)) - 1e-9).all(), "headed +x, back over the fold line"
+    # the same pull lengths and lifts as without the option (the draws after the picks' differ)
+    distance = np.linalg.norm(candidates.places - candidates.picks, axis=1)
+    assert distance.min() >= 0.05 - 1e-9 and distance.max() <= 0.2 + 1e-9
+    assert ((candidates.places - candidates.picks)[:, 2] >= 0).all()
+    half = sample_actions(mesh, CAMERA, np.random.default_rng(2), dataclasses.replace(config, fold_probability=0.5))
+    at_edge = np.abs(half.picks[:, 0] + 0.02) <= 0.011
+    assert 0.4 < at_edge.mean() < 0.8, "half at the fold edge, the rest at corners (some of those there too)"
+
+
+def test_without_fold_edges_or_with_probability_0_the_fold_option_changes_no_candidate():
+    sheet = flat_sheet(17, 0.16)
+    mesh, _ = flap_sheet()
+    for cloth, probability in ((sheet, 1.0), (mesh, 0.0)):
+        plain = sample_actions(cloth, CAMERA, np.random.default_rng(4), SamplerConfig(num_candidates=100))
+        folds = sample_actions(cloth, CAMERA, np.random.default_rng(4), SamplerConfig(num_candidates=100,
+                                                                                     fold_probability=probability))
+        np.testing.assert_array_equal(plain.picks, folds.picks)
+        if probability == 0.0:
+            np.testing.assert_array_equal(plain.places, folds.places)
+
+
+def test_a_fold_probability_outside_0_1_is_refused():
+    from medor_core.types import InvalidDataError
+
+    with pytest.raises(InvalidDataError, match="fold_probability"):
+        SamplerConfig(fold_probability=-0.1)
+
+
 def test_an_outward_probability_outside_0_1_is_refused():
     from medor_core.types import InvalidDataError
 
@@ -226,22 +298,30 @@ def test_model_choices_parse_per_category_and_a_bad_entry_names_the_field_and_en
         "Shirt": ModelChoice("mujoco", 40, "area", 1.0), "Trousers": ModelChoice("xpbd", 500, "", 0.5)}
     assert parse_model_choices("Shirt=xpbd:500:outward=0.25", "canonicalization_models", rewards=False) == {
         "Shirt": ModelChoice("xpbd", 500, "", 0.25)}
+    # and of picks at fold edges, with or without the other options
+    assert parse_model_choices("Trousers=xpbd:500:folds=0.5, Shirt=mujoco:40:area:outward=1:folds=1",
+                               "flattening_models") == {
+        "Trousers": ModelChoice("xpbd", 500, "", None, 0.5), "Shirt": ModelChoice("mujoco", 40, "area", 1.0, 1.0)}
     for text, says in [("Shirt=mujoco:40:outward=2", "outward '2' is not a number in [0, 1]"),
                        ("Shirt=mujoco:40:outward=lots", "outward 'lots' is not a number in [0, 1]"),
+                       ("Shirt=mujoco:40:folds=-1", "folds '-1' is not a number in [0, 1]"),
+                       ("Shirt=mujoco:40:creases=1", "reward 'creases=1' is not one of"),
                        ("Shirt=mujoco:40:area:discs", "reward 'discs' is not one of discs, area (given once)")]:
         with pytest.raises(ValueError, match="flattening_models") as error:
             parse_model_choices(text, "flattening_models")
         assert says in str(error.value), (text, str(error.value))
 
 
-def test_a_category_with_its_own_outward_share_samples_with_it_and_others_with_the_sampler():
+def test_a_category_with_its_own_shares_samples_with_them_and_others_with_the_sampler():
     from medor_planner.planner import ModelChoice
 
-    config = PlannerConfig(sampler=SamplerConfig(num_candidates=500, outward_probability=0.0),
+    config = PlannerConfig(sampler=SamplerConfig(num_candidates=500, outward_probability=0.0, fold_probability=0.25),
                            category_models={"Shirt": ModelChoice("mujoco", 40, "area", 1.0),
-                                            "Dress": ModelChoice("xpbd", 30)})
-    assert (config.sampler_for("Shirt").num_candidates, config.sampler_for("Shirt").outward_probability) == (40, 1.0)
-    assert (config.sampler_for("Dress").num_candidates, config.sampler_for("Dress").outward_probability) == (30, 0.0)
+                                            "Dress": ModelChoice("xpbd", 30),
+                                            "Skirt": ModelChoice("xpbd", 20, "", None, 0.75)})
+    shares = {category: (config.sampler_for(category).num_candidates, config.sampler_for(category).outward_probability,
+                         config.sampler_for(category).fold_probability) for category in ("Shirt", "Dress", "Skirt")}
+    assert shares == {"Shirt": (40, 1.0, 0.25), "Dress": (30, 0.0, 0.25), "Skirt": (20, 0.0, 0.75)}
     assert config.sampler_for("Trousers") == config.sampler
 
 

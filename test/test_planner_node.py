@@ -242,8 +242,8 @@ def test_a_category_with_its_own_model_is_rolled_out_by_that_model_of_dynamics_n
     feeder.sheet = dataclasses.replace(feeder.sheet, category="Shirt")
     feeder.publish_mesh()
     dynamics = start_node("dynamics_node", {"extra_models": "mujoco"}, tmp_path)
-    planner = start_planner({"flattening_models": "Shirt=mujoco:3:area, Dress=xpbd:20:outward=1",
-                             "outward_probability": 0.5, "dry_run": True})
+    planner = start_planner({"flattening_models": "Shirt=mujoco:3:area, Dress=xpbd:20:outward=1:folds=0.25",
+                             "outward_probability": 0.5, "fold_probability": 0.5, "dry_run": True})
     try:
         spin_until(feeder.executor, lambda: feeder.decisions or planner.poll() is not None, 120.0)
     finally:
@@ -251,8 +251,8 @@ def test_a_category_with_its_own_model_is_rolled_out_by_that_model_of_dynamics_n
         stop_nodes([dynamics])
     assert feeder.decisions and feeder.decisions[0].num_candidates == 3 + 1, output  # + the no-op
     assert "Shirt: mujoco with 3 and the area reward" in output, output
-    assert "50% of the places pulled outward" in output, output
-    assert "Dress: xpbd with 20, 100% of its places pulled outward" in output, output
+    assert "50% of the places pulled outward, 50% of the picks at fold edges" in output, output
+    assert "Dress: xpbd with 20, 100% of its places pulled outward, 25% of its picks at fold edges" in output, output
     assert "4 candidates rolled out with mujoco" in output and "(area reward)" in output, output
     assert "predicted 4 rollouts with mujoco" in dynamics.tail(), dynamics.tail()
 
@@ -290,3 +290,14 @@ def test_outward_parameters_set_the_samplers_outward_pulls():
     values.update(outward_probability=0.5, outward_spread_deg=30.0)
     sampler = PlannerNode.loop_config(values).planner.sampler
     assert (sampler.outward_probability, sampler.outward_spread_deg) == (0.5, 30.0)
+
+
+def test_fold_parameters_set_the_samplers_fold_picks():
+    from medor_planner.planner_node import PARAMETERS, PlannerNode
+
+    values = {spec.name: spec.default for spec in PARAMETERS}
+    sampler = PlannerNode.loop_config(values).planner.sampler
+    assert (sampler.fold_probability, sampler.fold_spread_deg) == (0.0, 45.0)  # none: the paper's picks
+    values.update(fold_probability=0.5, fold_spread_deg=20.0)
+    sampler = PlannerNode.loop_config(values).planner.sampler
+    assert (sampler.fold_probability, sampler.fold_spread_deg) == (0.5, 20.0)

@@ -321,9 +321,10 @@ class Graph:
 
 def planned_with(category: str, task: str, method: str, planner_params: dict, settings: EvalSettings) -> str:
     """What planner_node started with ``planner_params`` (over its installed planner.yaml) plans the
-    category with: "MODEL, CANDIDATES", for flattening ", REWARD", and ", P% outward" when its places
-    are pulled outward, e.g. "mujoco, 40, area"; the results name it, since the shipped per-category
-    table may choose."""
+    category with: "MODEL, CANDIDATES", for flattening ", REWARD", ", P% outward" when its places are
+    pulled outward and ", P% at folds" when its picks are at fold edges, e.g. "mujoco, 40, area"; the
+    results name it, since the shipped per-category table may choose (Random's one candidate follows
+    the global shares, not the table's)."""
     import yaml
 
     from medor_core.paths import package_config
@@ -336,7 +337,8 @@ def planned_with(category: str, task: str, method: str, planner_params: dict, se
     table = str(values.get(f"{task}_models") or "").strip('"')
     # the planner's own per-category lookups (model_for, sampler_for, reward_for), not a copy of them
     sampler = SamplerConfig(num_candidates=int(values["num_candidates"]),
-                            outward_probability=float(values.get("outward_probability", 0.0)))
+                            outward_probability=float(values.get("outward_probability", 0.0)),
+                            fold_probability=float(values.get("fold_probability", 0.0)))
     planner = PlannerConfig(task=task, sampler=sampler,
                             flattening_reward=str(values["flattening_reward"]),
                             category_models=parse_model_choices(table, f"{task}_models", rewards=task == "flattening"))
@@ -347,10 +349,10 @@ def planned_with(category: str, task: str, method: str, planner_params: dict, se
     else:
         model = planner.model_for(category) or str(settings.dynamics_params.get("model", settings.model_for(category)))
     sampler = planner.sampler_for(category)
-    candidates, outward = sampler.num_candidates, sampler.outward_probability
     reward = planner.reward_for(category)
-    return (f"{model}, {candidates}" + (f", {reward}" if task == "flattening" and method != "random" else "")
-            + (f", {outward:.0%} outward" if outward > 0 and method != "random" else ""))
+    return (f"{model}, {sampler.num_candidates}" + (f", {reward}" if task == "flattening" and method != "random" else "")
+            + (f", {sampler.outward_probability:.0%} outward" if sampler.outward_probability > 0 else "")
+            + (f", {sampler.fold_probability:.0%} at folds" if sampler.fold_probability > 0 else ""))
 
 
 def run_episode(watcher: Watcher, graph: Graph, episode: Episode, state, out: Path) -> EpisodeResult:

@@ -8,9 +8,10 @@ planner_node:
     coverage_radius: 0.01        # discs: m per vertex (paper)
     num_candidates: 500          # paper: 500 + a no-op (may change at run time)
     # per garment category its own dynamics model (dynamics_node's model or extra_models) and
-    # candidates, for one task, for flattening its reward, and its share of outward pulls:
-    # "CATEGORY=MODEL:CANDIDATES[:REWARD][:outward=P], ..."; other categories: dynamics_node's
-    # model, num_candidates, flattening_reward and outward_probability. Shirt: on 8 fresh test
+    # candidates, for one task, for flattening its reward, and its shares of outward pulls and fold
+    # picks: "CATEGORY=MODEL:CANDIDATES[:REWARD][:outward=P][:folds=P], ..."; other categories:
+    # dynamics_node's model, num_candidates, flattening_reward, outward_probability and
+    # fold_probability. Shirt: on 8 fresh test
     # states (Oracle) mujoco 0.53 against XPBD's 0.21 after 3 actions, +0.32 [+0.14, +0.51] paired;
     # from MEDOR's perceived meshes level, at 5-7x XPBD's rollout time (docs/planning.md, "Shirt
     # plans with mujoco"). Dress, Skirt: ahead after 2 actions but not after 3 ("Paired on fresh
@@ -24,6 +25,8 @@ planner_node:
     max_place_distance: 0.2      # m: places U[0.05, this] from their picks (paper; 0.3: docs/planning.md)
     outward_probability: 0.0     # share of places pulled away from the cloth's centre (0: paper; docs/planning.md)
     outward_spread_deg: 45.0     # outward pulls: heading within this of straight away from the centre
+    fold_probability: 0.0        # share of picks at fold edges (a layer's free edge), pulled back over the layer
+    fold_spread_deg: 45.0        # fold picks: heading within this of straight back over the layer
     rollouts_service: /medor/predict_rollouts   # /sim/predict_rollouts: the simulator itself (a ceiling)
     method: medor                # carried by goals and /medor/decision
     in_process: false            # true: run the rollout engine here instead of calling dynamics_node

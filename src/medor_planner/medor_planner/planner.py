@@ -6,8 +6,8 @@ service (planner_node) or the rollout engine in-process. Canonicalization goals 
 the mesh's rest (canonical) pose: rotated by each symmetry yaw, laid front up and pressed flat onto
 the table (the reference code drops them in the dynamics model at 10 g; pressing flat is the limit
 of that drop, without its cost). ``PlannerConfig.category_models`` gives a garment category its own
-dynamics model and candidate count, for flattening its reward, and its share of outward pulls
-(``parse_model_choices``: planner_node's ``flattening_models``).
+dynamics model and candidate count, for flattening its reward, and its shares of outward pulls and
+of picks at fold edges (``parse_model_choices``: planner_node's ``flattening_models``).
 """
 
 from __future__ import annotations
@@ -43,23 +43,30 @@ GOAL_HEIGHT_M = 0.003  # pressed-flat goal vertices rest this high (half the clo
 class ModelChoice:
     """The dynamics model (one of ``DYNAMICS_MODELS``) and the candidates per decision for a category, its
     flattening reward (one of ``FLATTENING_REWARDS``; "" = ``PlannerConfig.flattening_reward``) and the
-    share of its places pulled outward (``SamplerConfig.outward_probability``; None = the sampler's)."""
+    share of its places pulled outward (``SamplerConfig.outward_probability``) and of its picks at fold
+    edges (``SamplerConfig.fold_probability``; None = the sampler's)."""
 
     model: str
     candidates: int
     reward: str = ""
     outward_probability: float | None = None
+    fold_probability: float | None = None
+
+
+#: a table entry's options that set a share of the sampler's draws: option name -> ModelChoice field
+SHARE_OPTIONS = {"outward": "outward_probability", "folds": "fold_probability"}
 
 
 def parse_model_choices(text: str, field_name: str, rewards: bool = True) -> dict[str, ModelChoice]:
-    """``"Shirt=mujoco:40:area:outward=1, Trousers=xpbd:500"`` (comma-separated
-    ``CATEGORY=MODEL:CANDIDATES[:REWARD][:outward=P]``; "" = none) as {category: ModelChoice}. REWARD
-    (one of ``FLATTENING_REWARDS``) is allowed only with ``rewards`` (the flattening table: a model that
-    ranks is planned with ``area``, one that does not with ``discs``, docs/planning.md); ``outward=P``
-    (P in [0, 1]) pulls that share of the category's places away from the cloth's centre. Raises
-    ValueError naming ``field_name`` and the bad entry. (A string rather than a string array: ROS 2
-    cannot type an empty array given in a parameters file.)"""
-    form = "CATEGORY=MODEL:CANDIDATES" + ("[:REWARD]" if rewards else "") + "[:outward=P]"
+    """``"Shirt=mujoco:40:area:outward=1, Trousers=xpbd:500:folds=0.5"`` (comma-separated
+    ``CATEGORY=MODEL:CANDIDATES[:REWARD][:outward=P][:folds=P]``; "" = none) as {category: ModelChoice}.
+    REWARD (one of ``FLATTENING_REWARDS``) is allowed only with ``rewards`` (the flattening table: a model
+    that ranks is planned with ``area``, one that does not with ``discs``, docs/planning.md);
+    ``outward=P`` (P in [0, 1]) pulls that share of the category's places away from the cloth's centre,
+    ``folds=P`` picks that share at fold edges. Raises ValueError naming ``field_name`` and the bad
+    entry. (A string rather than a string array: ROS 2 cannot type an empty array given in a parameters
+    file.)"""
+    form = "CATEGORY=MODEL:CANDIDATES" + ("[:REWARD]" if rewards else "") + "[:outward=P][:folds=P]"
     choices = {}
     for entry in (item.strip() for item in text.split(",")):
         if not entry:
@@ -75,16 +82,18 @@ def parse_model_choices(text: str, field_name: str, rewards: bool = True) -> dic
             raise ValueError(f"{field_name}: entry {entry!r}: model {model!r} is not one of {', '.join(DYNAMICS_MODELS)}")
         if not count.isdigit() or not 1 <= int(count) <= 4096:
             raise ValueError(f"{field_name}: entry {entry!r}: candidates {count!r} is not a number in [1, 4096]")
-        reward, outward = "", None
+        reward, shares = "", {}
         for option in (part.strip() for part in rest.split(":")) if has_options else ():
-            if option.startswith("outward="):
-                value = option.removeprefix("outward=").strip()
+            name, is_share, value = option.partition("=")
+            if is_share and name.strip() in SHARE_OPTIONS:
+                name, value = name.strip(), value.strip()
                 try:
-                    outward = float(value)
+                    share = float(value)
                 except ValueError:
-                    outward = -1.0
-                if not 0.0 <= outward <= 1.0:
-                    raise ValueError(f"{field_name}: entry {entry!r}: outward {value!r} is not a number in [0, 1]")
+                    share = -1.0
+                if not 0.0 <= share <= 1.0:
+                    raise ValueError(f"{field_name}: entry {entry!r}: {name} {value!r} is not a number in [0, 1]")
+                shares[SHARE_OPTIONS[name]] = share
             elif not rewards:
                 raise ValueError(f"{field_name}: entry {entry!r}: expected {form} (a reward is chosen for flattening only)")
             elif option not in FLATTENING_REWARDS or reward:
@@ -94,7 +103,7 @@ def parse_model_choices(text: str, field_name: str, rewards: bool = True) -> dic
                 reward = option
         if category in choices:
             raise ValueError(f"{field_name}: {category} is named twice")
-        choices[category] = ModelChoice(model, int(count), reward, outward)
+        choices[category] = ModelChoice(model, int(count), reward, **shares)
     return choices
 
 
@@ -116,8 +125,8 @@ class PlannerConfig:
         choice = self.category_models.get(category)
         if choice is None:
             return self.sampler
-        outward = self.sampler.outward_probability if choice.outward_probability is None else choice.outward_probability
-        return replace(self.sampler, num_candidates=choice.candidates, outward_probability=outward)
+        shares = {name: getattr(choice, name) for name in SHARE_OPTIONS.values() if getattr(choice, name) is not None}
+        return replace(self.sampler, num_candidates=choice.candidates, **shares)
 
     def model_for(self, category: str) -> str:
         """The dynamics model to ask for ("" = the service's default)."""

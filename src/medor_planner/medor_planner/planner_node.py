@@ -76,12 +76,13 @@ PARAMETERS = [
     ParameterSpec("task", "flattening", "flattening or canonicalization", choices=TASKS),
     ParameterSpec("num_candidates", 500, "sampled actions per decision (paper: 500), plus a no-op", low=1, high=4096,
                   read_only=False),
-    ParameterSpec("flattening_models", "", "flattening: CATEGORY=MODEL:CANDIDATES[:REWARD][:outward=P] entries, "
-                  "comma-separated (e.g. Skirt=mujoco:40:area): that category's meshes are rolled out with that "
-                  "dynamics model (dynamics_node's model or extra_models) and that many candidates, scored with "
-                  "that reward (default flattening_reward), and that share of its places pulled outward (default "
-                  "outward_probability); other categories: dynamics_node's model, num_candidates, "
-                  "flattening_reward and outward_probability"),
+    ParameterSpec("flattening_models", "", "flattening: CATEGORY=MODEL:CANDIDATES[:REWARD][:outward=P][:folds=P] "
+                  "entries, comma-separated (e.g. Skirt=mujoco:40:area): that category's meshes are rolled out with "
+                  "that dynamics model (dynamics_node's model or extra_models) and that many candidates, scored with "
+                  "that reward (default flattening_reward), with that share of its places pulled outward (default "
+                  "outward_probability) and of its picks at fold edges (default fold_probability); other "
+                  "categories: dynamics_node's model, num_candidates, flattening_reward, outward_probability and "
+                  "fold_probability"),
     ParameterSpec("canonicalization_models", "", "canonicalization: as flattening_models, without a reward"),
     ParameterSpec("seed", 0, "seed of the action sampler", low=0, high=2**32 - 1),
     ParameterSpec("flattening_reward", "discs", "flattening reward: discs (paper: a disc per vertex) or area (the "
@@ -101,6 +102,11 @@ PARAMETERS = [
                   low=0.0, high=1.0),
     ParameterSpec("outward_spread_deg", SamplerConfig.outward_spread_deg, "outward pulls: the heading's largest "
                   "turn from straight away from the centre, degrees", low=0.0, high=180.0),
+    ParameterSpec("fold_probability", SamplerConfig.fold_probability, "share of picks at fold edges of the mesh's "
+                  "rendered depth (the free edge of a layer lying on other cloth), each pulled back over its layer "
+                  "(0: none)", low=0.0, high=1.0),
+    ParameterSpec("fold_spread_deg", SamplerConfig.fold_spread_deg, "fold picks: the heading's largest turn from "
+                  "straight back over the layer, degrees", low=0.0, high=180.0),
     ParameterSpec("rollouts_service", PREDICT_ROLLOUTS_SERVICE,
                   "the dynamics service: /medor/predict_rollouts, or /sim/predict_rollouts (the simulator: a ceiling)"),
     ParameterSpec("method", "medor", "method name carried by goals and decisions (medor, oracle, vcd, ...)"),
@@ -176,11 +182,15 @@ class PlannerNode(Node):
                          + (f" and the {choice.reward} reward" if choice.reward else "")
                          + (f", {choice.outward_probability:.0%} of its places pulled outward"
                             if choice.outward_probability is not None else "")
+                         + (f", {choice.fold_probability:.0%} of its picks at fold edges"
+                            if choice.fold_probability is not None else "")
                          for category, choice in category_models.items())
         self.get_logger().info(f"planning {values['task']} on {values['mesh_topic']} with "
                                f"{values['num_candidates']} candidates{chosen}"
                                + (f", {values['outward_probability']:.0%} of the places pulled outward"
                                   if values["outward_probability"] > 0 else "")
+                               + (f", {values['fold_probability']:.0%} of the picks at fold edges"
+                                  if values["fold_probability"] > 0 else "")
                                + (" (dry run)" if values["dry_run"] else ""))
 
     @staticmethod
@@ -198,7 +208,9 @@ class PlannerNode(Node):
                                 pick_strategy=values["pick_strategy"],
                                 distance_range=(SamplerConfig.distance_range[0], values["max_place_distance"]),
                                 outward_probability=values["outward_probability"],
-                                outward_spread_deg=values["outward_spread_deg"])
+                                outward_spread_deg=values["outward_spread_deg"],
+                                fold_probability=values["fold_probability"],
+                                fold_spread_deg=values["fold_spread_deg"])
         planner = PlannerConfig(task=values["task"], sampler=sampler, flattening_reward=values["flattening_reward"],
                                 coverage_radius=values["coverage_radius"],
                                 category_models=PlannerNode.task_models(values))

@@ -20,7 +20,12 @@ workspace, which the executor would otherwise reject (redrawing them instead, up
 not help: best of 30 simulated candidates on 5 Trousers states NI +0.26 against +0.29 clipped). A
 no-op (place = pick) is appended when ``include_noop``. ``outward_probability`` (0 by default, the
 paper's) turns that share of the place directions away from the cloth's centre (offered: docs/planning.md,
-"Outward pulls" in the section "Paired on fresh states").
+"Outward pulls" in the section "Paired on fresh states"). ``fold_probability`` (0 by default)
+picks that share at fold edges of the mesh's rendered depth (``fold_edge_pixels``: the free edge of
+a layer lying on other cloth) and pulls each back over its layer (the heading from the drop
+towards the upper layer, turned by up to ``fold_spread_deg``: a flap folded over turns back over its
+fold line), keeping its pull length and lift; a mesh with no fold edge keeps the picks of
+``pick_strategy`` (docs/planning.md "Picks at fold edges").
 """
 
 from __future__ import annotations
@@ -30,8 +35,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from medor_core.camera import PinholeCamera
-from medor_core.corners import harris_corner_pixels
-from medor_core.raycast import render
+from medor_core.corners import fold_edge_pixels, harris_corner_pixels
+from medor_core.raycast import RenderedFrame, render
 from medor_core.types import ClothMesh, InvalidDataError
 from medor_core.workspace import WORKSPACE_HALF_EXTENT_M
 
@@ -56,12 +61,18 @@ class SamplerConfig:
     # paper's uniform directions (and the same draws as before the option); meant for flattening
     outward_probability: float = 0.0
     outward_spread_deg: float = 45.0
+    # share of picks at fold edges, each pulled back over its layer (heading turned by
+    # U(-fold_spread_deg, +fold_spread_deg)); 0 = none (and the same draws as before the option)
+    fold_probability: float = 0.0
+    fold_spread_deg: float = 45.0
 
     def __post_init__(self) -> None:
         if self.pick_strategy not in PICK_STRATEGIES:
             raise InvalidDataError(f"pick_strategy: {self.pick_strategy!r} is not one of {PICK_STRATEGIES}")
         if not 0.0 <= self.outward_probability <= 1.0:
             raise InvalidDataError(f"outward_probability: {self.outward_probability} is not in [0, 1]")
+        if not 0.0 <= self.fold_probability <= 1.0:
+            raise InvalidDataError(f"fold_probability: {self.fold_probability} is not in [0, 1]")
 
 
 @dataclass(frozen=True, eq=False)
@@ -87,11 +98,10 @@ def _bbox_pick_points(positions: np.ndarray, candidates: np.ndarray, camera: Pin
     return origin + rays * ((height - origin[2]) / rays[:, 2])[:, None]
 
 
-def _corner_pick_points(mesh: ClothMesh, camera: PinholeCamera, k: int, rng: np.random.Generator,
+def _corner_pick_points(frame: RenderedFrame, camera: PinholeCamera, k: int, rng: np.random.Generator,
                         config: SamplerConfig) -> np.ndarray | None:
-    """(k, 3) points on the rendered mesh at Harris corners of its silhouette (or uniform silhouette
-    pixels); None when the mesh covers no pixel."""
-    frame = render(camera, mesh.positions, mesh.faces, table=False)
+    """(k, 3) points on the rendered mesh ``frame`` at Harris corners of its silhouette (or uniform
+    silhouette pixels); None when the mesh covers no pixel."""
     cloth = np.argwhere(frame.mask)
     if not len(cloth):
         return None
@@ -100,8 +110,33 @@ def _corner_pick_points(mesh: ClothMesh, camera: PinholeCamera, k: int, rng: np.
     at_corner = rng.random(k) < config.corner_probability
     rows_cols = np.where(at_corner[:, None], pool[rng.integers(len(pool), size=k)], cloth[rng.integers(len(cloth), size=k)])
     rows, columns = rows_cols[:, 0], rows_cols[:, 1]
+    return _surface_points(frame, camera, rows, columns)
+
+
+def _surface_points(frame: RenderedFrame, camera: PinholeCamera, rows: np.ndarray, columns: np.ndarray) -> np.ndarray:
+    """(n, 3) world points of the rendered surface at pixels (rows, columns), each (n,) int."""
     depth = frame.depth[rows, columns].astype(np.float64)
     return camera.camera_to_world(camera.pixel_rays()[rows, columns] * depth[:, None])
+
+
+def _fold_picks(frame: RenderedFrame, camera: PinholeCamera, k: int, rng: np.random.Generator,
+                config: SamplerConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Which of k picks go to fold edges ((k,) bool), their (F, 3) world points on the upper layer
+    and (F,) world headings back over the layer (radians, turned by up to ``fold_spread_deg``); None
+    when the rendered mesh has no fold edge."""
+    pixels, towards = fold_edge_pixels(frame.mask, frame.depth)
+    if not len(pixels):
+        return None
+    at_fold = rng.random(k) < config.fold_probability
+    chosen = rng.integers(len(pixels), size=int(at_fold.sum()))
+    rows, columns = pixels[chosen, 0], pixels[chosen, 1]
+    # an image step (d_row, d_col) at fixed depth moves the camera-frame point by (d_col/fx, d_row/fy, 0)
+    intr = camera.intrinsics
+    step_camera = np.column_stack([towards[chosen, 1] / intr.fx, towards[chosen, 0] / intr.fy, np.zeros(len(chosen))])
+    step_world = -step_camera @ camera.world_from_camera[:3, :3].T  # away from the drop
+    spread = np.deg2rad(config.fold_spread_deg)
+    headings = np.arctan2(step_world[:, 1], step_world[:, 0]) + rng.uniform(-spread, spread, len(chosen))
+    return at_fold, _surface_points(frame, camera, rows, columns), headings
 
 
 def _world_rays(camera: PinholeCamera, uv: np.ndarray) -> np.ndarray:
@@ -134,14 +169,26 @@ def sample_actions(mesh: ClothMesh, camera: PinholeCamera, rng: np.random.Genera
     visible = mesh.visibility if mesh.visibility is not None and mesh.visibility.any() else np.ones(len(positions), bool)
     candidates = np.flatnonzero(visible)
     k = config.num_candidates
+    wants_frame = bool(mesh.num_faces) and (config.pick_strategy == "corners" or config.fold_probability > 0.0)
+    frame = render(camera, mesh.positions, mesh.faces, table=False) if wants_frame else None
     points = None
-    if config.pick_strategy == "corners" and mesh.num_faces:
-        points = _corner_pick_points(mesh, camera, k, rng, config)
+    if config.pick_strategy == "corners" and frame is not None:
+        points = _corner_pick_points(frame, camera, k, rng, config)
     if points is None:
         points = _bbox_pick_points(positions, candidates, camera, k, rng, config)
+    folds = _fold_picks(frame, camera, k, rng, config) if config.fold_probability > 0.0 and frame is not None else None
+    if folds is not None:
+        points[folds[0]] = folds[1]
     nearest = candidates[np.argmin(((points[:, None, :] - positions[None, candidates]) ** 2).sum(-1), axis=1)]
     picks = positions[nearest]
-    places = picks + _offsets(rng, picks, positions[candidates, :2].mean(axis=0), config)
+    offsets = _offsets(rng, picks, positions[candidates, :2].mean(axis=0), config)
+    if folds is not None:
+        # the same horizontal length and lift, the heading back over the layer
+        at_fold, _, headings = folds
+        horizontal = np.linalg.norm(offsets[at_fold, :2], axis=1)
+        offsets[at_fold, 0] = horizontal * np.cos(headings)
+        offsets[at_fold, 1] = horizontal * np.sin(headings)
+    places = picks + offsets
     places[:, :2] = np.clip(places[:, :2], -config.workspace_half_extent, config.workspace_half_extent)
     if config.include_noop:
         picks = np.vstack([picks, positions[candidates[0]]])
