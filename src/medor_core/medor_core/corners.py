@@ -18,10 +18,10 @@ def harris_corner_pixels(mask: np.ndarray) -> np.ndarray:
     return corners.astype(int)
 
 
-# A layer's free edge lying on the cloth below drops the depth by at least the two layers' contact
-# gap (2 x the simulator's 2 mm collision margin) plus the top layer's own droop; wrinkles slope at
-# most ~45 deg, 2.7 mm a pixel of the 200 px image (0.54 m wide): 8 mm within 2 pixels separates the
-# two on the test states (docs/planning.md "Picks at fold edges").
+# A layer's free edge lying on other cloth drops the depth by centimetres (the lines of
+# docs/images/fold-edges-trousers.png), a smooth layer by about 2 mm within 2 pixels of the 200 px
+# image (0.54 m wide; median inside the cloth of folded Trousers test states): 8 mm within 2 pixels
+# marks 6-10% of their cloth pixels, the fold lines (docs/planning.md "Picks at fold edges").
 FOLD_STEP_M = 0.008
 FOLD_WINDOW_PX = 5
 
