@@ -1,7 +1,7 @@
 """Pick points read from a cloth's image: Harris corners of its mask (the data collection and the
 planner's sampler favour them; MEDOR's SoftGym fork picks Harris corners of the cloth mask 90% of
-the time) and the fold edges of its depth image (the free edges of layers lying on other cloth, where a pull
-back over the layer turns a folded flap back over its fold line)."""
+the time) and the fold edges of its depth image (the free edges of layers lying on other cloth,
+where a pull back over the layer turns a folded flap back over its fold line)."""
 
 from __future__ import annotations
 
@@ -51,8 +51,10 @@ def fold_edge_pixels(mask: np.ndarray, depth: np.ndarray, step: float = FOLD_STE
     # pixels' windows): perpendicular to a straight edge, where the farthest pixel would be any of a tie
     half = window // 2
     padded = np.pad(cloth_depth, half, constant_values=-np.inf)
-    offsets = np.stack(np.meshgrid(np.arange(-half, half + 1), np.arange(-half, half + 1), indexing="ij"), -1).reshape(-1, 2)
-    neighbourhood = padded[pixels[:, None, 0] + half + offsets[None, :, 0], pixels[:, None, 1] + half + offsets[None, :, 1]]
+    span = np.arange(-half, half + 1)
+    offsets = np.stack(np.meshgrid(span, span, indexing="ij"), -1).reshape(-1, 2)  # (window^2, 2)
+    neighbourhood = padded[pixels[:, None, 0] + half + offsets[None, :, 0],
+                           pixels[:, None, 1] + half + offsets[None, :, 1]]  # (F, window^2)
     below = neighbourhood - cloth_depth[pixels[:, 0], pixels[:, 1]][:, None] >= step  # (F, window^2)
     towards = (below[:, :, None] * offsets[None]).sum(axis=1) / below.sum(axis=1, keepdims=True)
     length = np.linalg.norm(towards, axis=1)
