@@ -157,10 +157,16 @@ def _offsets(rng: np.random.Generator, picks: np.ndarray, centre: np.ndarray, co
         outward = rng.random(n) < config.outward_probability
         spread = np.deg2rad(config.outward_spread_deg)
         heading = np.arctan2(picks[:, 1] - centre[1], picks[:, 0] - centre[0]) + rng.uniform(-spread, spread, n)
-        horizontal = np.linalg.norm(offsets[:, :2], axis=1)
-        offsets[outward, 0] = (horizontal * np.cos(heading))[outward]
-        offsets[outward, 1] = (horizontal * np.sin(heading))[outward]
+        _turn_headings(offsets, outward, heading[outward])
     return offsets
+
+
+def _turn_headings(offsets: np.ndarray, which: np.ndarray, headings: np.ndarray) -> None:
+    """Turn the horizontal part of ``offsets[which]`` ((n, 3), in place; which: (n,) bool) to
+    ``headings`` ((which.sum(),) radians), keeping each pull's horizontal length and its lift."""
+    horizontal = np.linalg.norm(offsets[which, :2], axis=1)
+    offsets[which, 0] = horizontal * np.cos(headings)
+    offsets[which, 1] = horizontal * np.sin(headings)
 
 
 def sample_actions(mesh: ClothMesh, camera: PinholeCamera, rng: np.random.Generator,
@@ -183,11 +189,7 @@ def sample_actions(mesh: ClothMesh, camera: PinholeCamera, rng: np.random.Genera
     picks = positions[nearest]
     offsets = _offsets(rng, picks, positions[candidates, :2].mean(axis=0), config)
     if folds is not None:
-        # the same horizontal length and lift, the heading back over the layer
-        at_fold, _, headings = folds
-        horizontal = np.linalg.norm(offsets[at_fold, :2], axis=1)
-        offsets[at_fold, 0] = horizontal * np.cos(headings)
-        offsets[at_fold, 1] = horizontal * np.sin(headings)
+        _turn_headings(offsets, folds[0], folds[2])  # back over the layer
     places = picks + offsets
     places[:, :2] = np.clip(places[:, :2], -config.workspace_half_extent, config.workspace_half_extent)
     if config.include_noop:
