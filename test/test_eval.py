@@ -164,7 +164,12 @@ def test_a_category_runs_its_own_model_and_candidates_and_a_bad_entry_is_refused
     for argv, says in [(["--category-model", "Sock=mujoco"], "CATEGORY one of"),
                        (["--category-model", "Shirt=physx"], "is not one of"),
                        (["--category-candidates", "Shirt=0"], "is not a valid value"),
-                       (["--categories", "Shirt", "--category-model", "Shirt=mujoco"], "at most 128 candidates")]:
+                       (["--categories", "Shirt", "--category-model", "Shirt=mujoco"], "at most 128 candidates"),
+                       # what planner_node would refuse, named as the node names it (its specs, its table parser)
+                       (["--planner-param", "fold_probability:=1.5"], "'fold_probability' = 1.5"),
+                       (["--planner-param", "fold_probability:=1"], "expected a number like the default 0.0"),
+                       (["--planner-param", "pick_strategy:=edges"], "not one of ('bbox', 'corners')"),
+                       (["--planner-param", "flattening_models:=Shirt=mujoco"], "flattening_models")]:
         with pytest.raises(SystemExit) as exited:  # refused before any state is made or node started
             medor_eval.main(["--out", str(tmp_path / "refused"), *argv])
         assert exited.value.code == 2 and says in capsys.readouterr().err, argv

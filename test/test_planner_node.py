@@ -10,6 +10,7 @@ import time
 
 import numpy as np
 import pytest
+import yaml
 
 from conftest import call_until_answered, spin_until, stop_process
 
@@ -301,3 +302,58 @@ def test_fold_parameters_set_the_samplers_fold_picks():
     values.update(fold_probability=0.5, fold_spread_deg=20.0)
     sampler = PlannerNode.loop_config(values).planner.sampler
     assert (sampler.fold_probability, sampler.fold_spread_deg) == (0.5, 20.0)
+
+
+@pytest.mark.parametrize("overrides", [
+    {},
+    {"fold_probability": "0.5", "num_candidates": "40", "max_place_distance": "0.3", "include_noop": "false",
+     "flattening_models": "Trousers=xpbd:500:area:folds=0.5, Shirt=mujoco:40", "canonicalization_models": '""'},
+])
+def test_the_values_resolved_without_a_node_are_those_the_node_declares(ros_context, overrides):
+    """medor-eval says what planner_node plans with from resolve_parameters: the same values, read
+    from the same planner.yaml and -p overrides, as a node declaring PARAMETERS gets."""
+    from rclpy.node import Node
+
+    from medor_core.parameters import command_line_value, declare_parameters, resolve_parameters
+    from medor_core.paths import package_config
+    from medor_planner.loop import loop_config_from_parameters
+    from medor_planner.planner_node import PARAMETERS
+
+    shipped = package_config("medor_planner", "planner.yaml")
+    arguments = ["--ros-args", "--params-file", str(shipped)]
+    for name, value in overrides.items():
+        arguments += ["-p", f"{name}:={value}"]
+    node = Node("planner_node", context=ros_context, cli_args=arguments)
+    try:
+        declared = declare_parameters(node, PARAMETERS, arguments)
+    finally:
+        node.destroy_node()
+    file_values = yaml.safe_load(shipped.read_text())["planner_node"]["ros__parameters"]
+    resolved = resolve_parameters(PARAMETERS, [(str(shipped), file_values),
+                                               ("-p", {k: command_line_value(v) for k, v in overrides.items()})])
+    assert resolved == declared
+    assert all(type(resolved[name]) is type(declared[name]) for name in declared)  # 40 stays an int, 0.3 a float
+    assert loop_config_from_parameters(resolved) == loop_config_from_parameters(declared)
+
+
+@pytest.mark.parametrize("override, words", [
+    ("fold_probability:=1", "expected a number like the default 0.0"),
+    ("num_candidates:=0", "outside"),
+    ("pick_strategy:=edges", "not one of ('bbox', 'corners')"),
+])
+def test_what_the_node_refuses_resolve_parameters_refuses_naming_the_parameter(ros_context, override, words):
+    from rclpy.node import Node
+
+    from medor_core.parameters import ParameterError, command_line_value, declare_parameters, resolve_parameters
+    from medor_planner.planner_node import PARAMETERS
+
+    name, _, value = override.partition(":=")
+    node = Node("planner_node", context=ros_context, cli_args=["--ros-args", "-p", override])
+    try:
+        with pytest.raises(ParameterError, match=f"parameter '{name}'"):
+            declare_parameters(node, PARAMETERS, ["--ros-args", "-p", override])
+    finally:
+        node.destroy_node()
+    with pytest.raises(ParameterError, match=f"parameter '{name}'") as refused:
+        resolve_parameters(PARAMETERS, [("-p", {name: command_line_value(value)})])
+    assert words in str(refused.value) and "(from -p)" in str(refused.value)

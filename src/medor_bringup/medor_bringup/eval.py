@@ -320,28 +320,29 @@ class Graph:
 
 
 def planned_with(category: str, task: str, method: str, planner_params: dict, settings: EvalSettings) -> str:
-    """What planner_node started with ``planner_params`` (over its installed planner.yaml) plans the
-    category with: "MODEL, CANDIDATES", for flattening ", REWARD", ", P% outward" when its places are
-    pulled outward and ", P% at folds" when its picks are at fold edges, e.g. "mujoco, 40, area"; the
-    results name it, since the shipped per-category table may choose (Random's one candidate follows
-    the global shares, not the table's)."""
+    """What planner_node started with the overrides ``planner_params`` (``-p name:=value``, over its
+    installed planner.yaml) plans the category with: "MODEL, CANDIDATES", for flattening ", REWARD",
+    ", P% outward" when its places are pulled outward and ", P% at folds" when its picks are at fold
+    edges, e.g. "mujoco, 40, area"; the results name it, since the shipped per-category table may
+    choose (Random's one candidate follows the global shares, not the table's). The values are read as
+    the node reads them (its parameter specs, its configuration function): a value the node would
+    refuse raises ParameterError here, naming it, before any node starts."""
     import yaml
 
+    from medor_core.parameters import ParameterError, command_line_value, resolve_parameters
     from medor_core.paths import package_config
-    from medor_planner.planner import PlannerConfig, parse_model_choices
-    from medor_planner.sampler import SamplerConfig
+    from medor_planner.loop import loop_config_from_parameters
+    from medor_planner.planner_node import PARAMETERS
 
-    shipped = yaml.safe_load(package_config("medor_planner", "planner.yaml").read_text())["planner_node"][
-        "ros__parameters"]
-    values = {**shipped, **planner_params}
-    table = str(values.get(f"{task}_models") or "").strip('"')
-    # the planner's own per-category lookups (model_for, sampler_for, reward_for), not a copy of them
-    sampler = SamplerConfig(num_candidates=int(values["num_candidates"]),
-                            outward_probability=float(values.get("outward_probability", 0.0)),
-                            fold_probability=float(values.get("fold_probability", 0.0)))
-    planner = PlannerConfig(task=task, sampler=sampler,
-                            flattening_reward=str(values["flattening_reward"]),
-                            category_models=parse_model_choices(table, f"{task}_models", rewards=task == "flattening"))
+    shipped_file = package_config("medor_planner", "planner.yaml")
+    shipped = yaml.safe_load(shipped_file.read_text())["planner_node"]["ros__parameters"]
+    overrides = {name: command_line_value(value) for name, value in planner_params.items()}
+    values = resolve_parameters(PARAMETERS, [(str(shipped_file), shipped), ("the episode", {"task": task}),
+                                             ("medor-eval's -p overrides (--planner-param and its own)", overrides)])
+    try:
+        planner = loop_config_from_parameters(values).planner
+    except ValueError as error:
+        raise ParameterError(f"parameter {error}") from None
     if method == "ceiling":
         model = "the simulator"
     elif method == "random":
@@ -546,6 +547,7 @@ def main(argv: list[str] | None = None) -> int:
                             perception_params=parse_node_params(args.perception_param, parser, "--perception-param"),
                             planner_params=parse_node_params(args.planner_param, parser, "--planner-param"))
     check_mujoco_candidates(settings, args.categories, parser)
+    check_planner_params(settings, args.categories, args.tasks, parser)
     from rclpy.executors import ExternalShutdownException  # SIGTERM's end of a spin (SIGINT: KeyboardInterrupt)
 
     if args.worker_spec is not None:
@@ -591,6 +593,19 @@ def main(argv: list[str] | None = None) -> int:
     print(table)
     print(f"medor-eval: {time.monotonic() - begin:.0f} s; results in {args.out}", flush=True)
     return 0
+
+
+def check_planner_params(settings: EvalSettings, categories: list[str], tasks: list[str], parser) -> None:
+    """Refuse, before any state is made or node started, a ``--planner-param`` planner_node would
+    refuse (a wrong type, out of range, a bad table entry): its error names the parameter."""
+    from medor_core.parameters import ParameterError
+
+    for task in tasks:
+        for category in categories:
+            try:
+                planned_with(category, task, "oracle", settings.planner_params, settings)
+            except ParameterError as error:
+                parser.error(f"--planner-param: {error}")
 
 
 def positive_int(text: str) -> int:

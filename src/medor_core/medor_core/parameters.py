@@ -11,11 +11,15 @@ fails at start-up with the same kind of message::
 
 Read-only parameters are refused at run time by rclpy itself; :func:`refuse_unappliable_changes`
 adds a set-parameters callback that checks the choices of the others (rclpy checks ranges and types).
+:func:`resolve_parameters` gives, without a node, the values a node declaring the same specs would
+start with (a runner that starts the node says what it will plan with, and refuses what the node
+would refuse, with the same kind of message).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -64,6 +68,41 @@ class ParameterSpec:
         return None
 
 
+_KINDS = {bool: "a boolean", int: "an integer", float: "a number", str: "a string"}
+
+
+def command_line_value(text: str) -> bool | int | float | str:
+    """The value of ``-p name:=text`` as a node receives it: ``text`` read as a YAML scalar (``1`` an
+    integer, ``1.0`` a number, ``true`` a boolean, ``'""'`` the empty string, anything else itself)."""
+    value = yaml.safe_load(str(text))
+    return "" if value is None else value
+
+
+def resolve_parameters(specs: list[ParameterSpec], layers: Iterable[tuple[str, Mapping]]) -> dict:
+    """{name: value} a node declaring ``specs`` starts with when ``layers`` set them: (source,
+    {name: typed value}) pairs, later ones overriding earlier ones (a params file's entries, then
+    ``-p`` overrides read by :func:`command_line_value`). Checked as a node checks them (the type of
+    the default, ``low``/``high``, choices, finiteness); ParameterError names the parameter, its value
+    and the layer it came from. Names no spec declares are ignored, as a node ignores them."""
+    given: dict[str, tuple[object, str]] = {}
+    for source, values in layers:
+        given.update({name: (value, source) for name, value in values.items()})
+    resolved = {}
+    for spec in specs:
+        value, source = given.get(spec.name, (spec.default, "default"))
+        if type(value) is not type(spec.default):  # noqa: E721 - rclpy takes no int for a double, no bool for an int
+            raise ParameterError(f"parameter '{spec.name}' = {value!r} (from {source}): expected "
+                                 f"{_KINDS[type(spec.default)]} like the default {spec.default!r}")
+        if spec.low is not None and not spec.low <= value <= spec.high:
+            raise ParameterError(f"parameter '{spec.name}' = {value!r} (from {source}): outside "
+                                 f"[{spec.low}, {spec.high}]")
+        problem = spec.problem(value)
+        if problem:
+            raise ParameterError(f"parameter '{spec.name}' = {value!r} (from {source}): {problem}")
+        resolved[spec.name] = value
+    return resolved
+
+
 def parameter_source(node_name: str, name: str, args: list[str] | None) -> str:
     """Where the value of ``name`` came from in the command line ``args``: "-p name:=value", the last
     ``--params-file`` that sets it for ``node_name`` (or ``/**``), else "default"."""
@@ -92,7 +131,7 @@ def declare_parameters(node, specs: list[ParameterSpec], args: list[str] | None 
         try:
             value = node.declare_parameter(spec.name, spec.default, spec.descriptor()).value
         except InvalidParameterTypeException as error:
-            kind = {bool: "a boolean", int: "an integer", float: "a number", str: "a string"}[type(spec.default)]
+            kind = _KINDS[type(spec.default)]
             raise ParameterError(f"parameter '{spec.name}' (from {where()}): expected {kind} like the default "
                                  f"{spec.default!r} ({error})") from None
         except InvalidParameterValueException as error:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Callable
 
@@ -42,8 +43,8 @@ from medor_core.types import (
     RolloutResult,
 )
 from medor_core.workspace import WORLD_FRAME
-from medor_planner.planner import Plan, PlannerConfig, best_plan, rollout_request
-from medor_planner.sampler import Candidates, sample_actions
+from medor_planner.planner import Plan, PlannerConfig, best_plan, parse_model_choices, rollout_request
+from medor_planner.sampler import Candidates, SamplerConfig, sample_actions
 
 
 class Phase(enum.Enum):
@@ -78,6 +79,30 @@ class LoopConfig:
     # when the no-op is predicted best, sample and roll out new candidates on the same mesh up to this
     # many times before sending the no-op (0: send it at once, the paper)
     noop_resamples: int = 0
+
+
+def loop_config_from_parameters(values: Mapping) -> LoopConfig:
+    """The loop's configuration from planner_node's parameter values ({name: value} of its
+    ``PARAMETERS``, as the node declares them or as ``medor_core.parameters.resolve_parameters`` gives
+    them without a node), so the node and a runner that starts it (medor-eval says what it planned
+    with) read them one way. ValueError naming ``<task>_models`` and its bad entry."""
+    sampler = SamplerConfig(num_candidates=values["num_candidates"], include_noop=values["include_noop"],
+                            pick_strategy=values["pick_strategy"],
+                            distance_range=(SamplerConfig.distance_range[0], values["max_place_distance"]),
+                            outward_probability=values["outward_probability"],
+                            outward_spread_deg=values["outward_spread_deg"],
+                            fold_probability=values["fold_probability"],
+                            fold_spread_deg=values["fold_spread_deg"])
+    table = f"{values['task']}_models"
+    planner = PlannerConfig(task=values["task"], sampler=sampler, flattening_reward=values["flattening_reward"],
+                            coverage_radius=values["coverage_radius"],
+                            category_models=parse_model_choices(values[table], table,
+                                                                rewards=values["task"] == "flattening"))
+    limits = MeshLimits(max_vertices=values["max_vertices"], max_abs_coordinate=values["max_abs_coordinate"])
+    return LoopConfig(planner=planner, limits=limits, rollouts_timeout_s=values["rollouts_timeout_s"],
+                      goal_timeout_s=values["goal_timeout_s"], retry_delay_s=values["retry_delay_s"],
+                      max_actions=values["max_actions"], dry_run=values["dry_run"], method=values["method"],
+                      noop_resamples=values["noop_resamples"])
 
 
 # --- events ----------------------------------------------------------------------------------------

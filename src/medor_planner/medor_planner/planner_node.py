@@ -66,8 +66,8 @@ from medor_core.types import (
 )
 from medor_core.worker import Worker
 from medor_planner import loop as events
-from medor_planner.loop import LoopConfig, MeshLimits, PlannerLoop
-from medor_planner.planner import FLATTENING_REWARDS, Plan, PlannerConfig, parse_model_choices
+from medor_planner.loop import LoopConfig, MeshLimits, PlannerLoop, loop_config_from_parameters
+from medor_planner.planner import FLATTENING_REWARDS, Plan
 from medor_planner.sampler import PICK_STRATEGIES, SamplerConfig
 
 _LIMITS = MeshLimits()
@@ -194,31 +194,12 @@ class PlannerNode(Node):
                                + (" (dry run)" if values["dry_run"] else ""))
 
     @staticmethod
-    def task_models(values: dict) -> dict:
-        """{category: ModelChoice} of the task's ``<task>_models``; ParameterError naming a bad entry."""
-        name = f"{values['task']}_models"
+    def loop_config(values: dict) -> LoopConfig:
+        """The loop's configuration from the parameter values; ParameterError naming a bad table entry."""
         try:
-            return parse_model_choices(values[name], name, rewards=values["task"] == "flattening")
+            return loop_config_from_parameters(values)
         except ValueError as error:
             raise ParameterError(f"parameter {error}") from None
-
-    @staticmethod
-    def loop_config(values: dict) -> LoopConfig:
-        sampler = SamplerConfig(num_candidates=values["num_candidates"], include_noop=values["include_noop"],
-                                pick_strategy=values["pick_strategy"],
-                                distance_range=(SamplerConfig.distance_range[0], values["max_place_distance"]),
-                                outward_probability=values["outward_probability"],
-                                outward_spread_deg=values["outward_spread_deg"],
-                                fold_probability=values["fold_probability"],
-                                fold_spread_deg=values["fold_spread_deg"])
-        planner = PlannerConfig(task=values["task"], sampler=sampler, flattening_reward=values["flattening_reward"],
-                                coverage_radius=values["coverage_radius"],
-                                category_models=PlannerNode.task_models(values))
-        limits = MeshLimits(max_vertices=values["max_vertices"], max_abs_coordinate=values["max_abs_coordinate"])
-        return LoopConfig(planner=planner, limits=limits, rollouts_timeout_s=values["rollouts_timeout_s"],
-                          goal_timeout_s=values["goal_timeout_s"], retry_delay_s=values["retry_delay_s"],
-                          max_actions=values["max_actions"], dry_run=values["dry_run"], method=values["method"],
-                          noop_resamples=values["noop_resamples"])
 
     # -- the worker runs the loop ----------------------------------------------------------------
     def post(self, event) -> None:
