@@ -49,8 +49,12 @@ import tempfile
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:  # imported where used: medor_planner loads torch, its node rclpy
+    from medor_planner.planner import PlannerConfig
 
 from medor_bringup.evaluation import (
     METHOD_LABELS,
@@ -319,30 +323,31 @@ class Graph:
         stop_nodes(self.nodes)
 
 
-def planned_with(category: str, task: str, method: str, planner_params: dict, settings: EvalSettings) -> str:
-    """What planner_node started with the overrides ``planner_params`` (``-p name:=value``, over its
-    installed planner.yaml) plans the category with: "MODEL, CANDIDATES", for flattening ", REWARD",
-    ", P% outward" when its places are pulled outward and ", P% at folds" when its picks are at fold
-    edges, e.g. "mujoco, 40, area"; the results name it, since the shipped per-category table may
-    choose (Random's one candidate follows the global shares, not the table's). The values are read as
-    the node reads them (its parameter specs, its configuration function): a value the node would
-    refuse raises ParameterError here, naming it, before any node starts."""
+def planner_config(task: str, planner_params: dict) -> PlannerConfig:
+    """The PlannerConfig planner_node starts with for ``task`` given the overrides ``planner_params``
+    (``-p name:=value``, over its installed planner.yaml), read as the node reads them (its parameter
+    specs, its ``loop_config``): a value the node would refuse raises ParameterError, naming it."""
     import yaml
 
-    from medor_core.parameters import ParameterError, command_line_value, resolve_parameters
+    from medor_core.parameters import command_line_value, resolve_parameters
     from medor_core.paths import package_config
-    from medor_planner.loop import loop_config_from_parameters
-    from medor_planner.planner_node import PARAMETERS
+    from medor_planner.planner_node import PARAMETERS, PlannerNode
 
     shipped_file = package_config("medor_planner", "planner.yaml")
     shipped = yaml.safe_load(shipped_file.read_text())["planner_node"]["ros__parameters"]
     overrides = {name: command_line_value(value) for name, value in planner_params.items()}
     values = resolve_parameters(PARAMETERS, [(str(shipped_file), shipped), ("the episode", {"task": task}),
                                              ("medor-eval's -p overrides (--planner-param and its own)", overrides)])
-    try:
-        planner = loop_config_from_parameters(values).planner
-    except ValueError as error:
-        raise ParameterError(f"parameter {error}") from None
+    return PlannerNode.loop_config(values).planner
+
+
+def planned_with(category: str, task: str, method: str, planner_params: dict, settings: EvalSettings) -> str:
+    """What planner_node started with the overrides ``planner_params`` (:func:`planner_config`) plans
+    the category with: "MODEL, CANDIDATES", for flattening ", REWARD", ", P% outward" when its places
+    are pulled outward and ", P% at folds" when its picks are at fold edges, e.g. "mujoco, 40, area";
+    the results name it, since the shipped per-category table may choose (Random's one candidate
+    follows the global shares, not the table's)."""
+    planner = planner_config(task, planner_params)
     if method == "ceiling":
         model = "the simulator"
     elif method == "random":
@@ -547,7 +552,7 @@ def main(argv: list[str] | None = None) -> int:
                             perception_params=parse_node_params(args.perception_param, parser, "--perception-param"),
                             planner_params=parse_node_params(args.planner_param, parser, "--planner-param"))
     check_mujoco_candidates(settings, args.categories, parser)
-    check_planner_params(settings, args.categories, args.tasks, parser)
+    check_planner_params(settings, args.tasks, parser)
     from rclpy.executors import ExternalShutdownException  # SIGTERM's end of a spin (SIGINT: KeyboardInterrupt)
 
     if args.worker_spec is not None:
@@ -595,17 +600,16 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def check_planner_params(settings: EvalSettings, categories: list[str], tasks: list[str], parser) -> None:
+def check_planner_params(settings: EvalSettings, tasks: list[str], parser) -> None:
     """Refuse, before any state is made or node started, a ``--planner-param`` planner_node would
     refuse (a wrong type, out of range, a bad table entry): its error names the parameter."""
     from medor_core.parameters import ParameterError
 
-    for task in tasks:
-        for category in categories:
-            try:
-                planned_with(category, task, "oracle", settings.planner_params, settings)
-            except ParameterError as error:
-                parser.error(f"--planner-param: {error}")
+    for task in tasks:  # the values and the task's table do not depend on the category
+        try:
+            planner_config(task, settings.planner_params)
+        except ParameterError as error:
+            parser.error(f"--planner-param: {error}")
 
 
 def positive_int(text: str) -> int:
