@@ -203,6 +203,12 @@ def test_the_results_name_what_planned_from_the_flags_or_the_shipped_table(tmp_p
     assert planned("Dress", planner_params={"flattening_models": "Dress=xpbd:500:folds=0.5"}) == \
         "xpbd, 500, discs, 50% at folds"
     assert planned("Trousers", planner_params={"fold_probability": 1.0}) == "xpbd, 500, discs, 100% at folds"
+    # pulls towards the goal: canonicalization only (flattening has no goal)
+    towards = {"goal_probability": 0.5}
+    assert planned("Trousers", task="canonicalization", planner_params=towards) == "xpbd, 500, 50% towards the goal"
+    assert planned("Trousers", planner_params=towards) == "xpbd, 500, discs"
+    assert planned("Shirt", task="canonicalization", planner_params={
+        "canonicalization_models": "Shirt=xpbd:500:goals=1"}) == "xpbd, 500, 100% towards the goal"
     # Random's one candidate follows the global shares (its table is cleared)
     assert planned("Trousers", method="random", planner_params={"fold_probability": 1.0}) == "random, 1, 100% at folds"
     assert planned("Skirt", method="random") == "random, 1" and planned("Skirt", method="ceiling") == \

@@ -197,6 +197,63 @@ def test_an_outward_probability_outside_0_1_is_refused():
         SamplerConfig(outward_probability=1.5)
 
 
+def trousers_sheet(shift: tuple[float, float] = (0.0, 0.0)) -> ClothMesh:
+    """A flat Trousers-labelled sheet lying at its canonical goal (yaw 0), moved by ``shift`` (m)."""
+    sheet = flat_sheet(9, 0.16)
+    rest = sheet.positions[:, [0, 2, 1]] + [0.0, 0.0, 0.1]  # standing in the x-z plane, as a rest pose does
+    goal = canonical_goals(ClothMesh(positions=sheet.positions, faces=sheet.faces, rest_positions=rest,
+                                     category="Trousers"))[0]
+    return ClothMesh(positions=(goal + [*shift, 0.0]).astype(np.float32), faces=sheet.faces,
+                     rest_positions=rest, category="Trousers")
+
+
+def test_goal_pulls_head_straight_at_the_nearest_goal_as_far_as_the_longest_pull():
+    from medor_planner.planner import sample_candidates
+
+    for shift, length in (((0.0, 0.3), 0.2), ((0.0, 0.08), 0.08)):
+        mesh = trousers_sheet(shift)
+        goals = canonical_goals(mesh)
+        made = {}
+        for probability in (0.0, 1.0):
+            config = PlannerConfig(task="canonicalization", sampler=SamplerConfig(
+                num_candidates=200, include_noop=False, pick_strategy="bbox", goal_probability=probability))
+            made[probability] = sample_candidates(mesh, CAMERA, np.random.default_rng(3), config)
+        plain, towards = made[0.0], made[1.0]
+        np.testing.assert_array_equal(plain.picks, towards.picks)  # the same picks, lifts and lengths drawn
+        moves = towards.places - towards.picks
+        np.testing.assert_allclose(moves[:, 2], (plain.places - plain.picks)[:, 2])
+        target = goals[0, towards.pick_vertices, :2] - towards.picks[:, :2]  # yaw 0's goal lies nearest (yaw 180's
+        # is the sheet mirrored in x: every vertex but the middle column's further away)
+        assert np.linalg.norm(goals[0] - mesh.positions, axis=-1).mean() < np.linalg.norm(
+            goals[1] - mesh.positions, axis=-1).mean()
+        np.testing.assert_allclose(np.linalg.norm(moves[:, :2], axis=1), length, atol=1e-6)
+        np.testing.assert_allclose(moves[:, :2] / length, target / np.linalg.norm(target, axis=1, keepdims=True),
+                                   atol=1e-6)
+    half = sample_candidates(trousers_sheet((0.0, 0.3)), CAMERA, np.random.default_rng(3), PlannerConfig(
+        task="canonicalization", sampler=SamplerConfig(num_candidates=400, include_noop=False, goal_probability=0.5)))
+    heading_home = (half.places - half.picks)[:, 1] < -0.19  # straight back along -y by the longest pull
+    assert heading_home.mean() == pytest.approx(0.5, abs=0.1)
+
+
+def test_goal_pulls_are_for_canonicalization_only_and_need_the_goal_set():
+    from medor_core.types import InvalidDataError
+    from medor_planner.planner import ModelChoice, sample_candidates
+
+    mesh = trousers_sheet((0.1, 0.0))
+    config = PlannerConfig(task="flattening", sampler=SamplerConfig(num_candidates=50, goal_probability=1.0),
+                           category_models={"Shirt": ModelChoice("xpbd", 20, goal_probability=0.5)})
+    assert config.sampler_for("Trousers").goal_probability == 0.0 and config.sampler_for("Shirt").goal_probability == 0.0
+    flattening = sample_candidates(mesh, CAMERA, np.random.default_rng(1), config)
+    plain = sample_actions(mesh, CAMERA, np.random.default_rng(1), SamplerConfig(num_candidates=50))
+    np.testing.assert_array_equal(flattening.places, plain.places)
+    canonicalization = dataclasses.replace(config, task="canonicalization")
+    assert canonicalization.sampler_for("Shirt").goal_probability == 0.5
+    with pytest.raises(InvalidDataError, match="goal_probability 1.0: needs the goal set"):
+        sample_actions(mesh, CAMERA, np.random.default_rng(1), SamplerConfig(goal_probability=1.0))
+    with pytest.raises(InvalidDataError, match="goal_probability"):
+        SamplerConfig(goal_probability=1.5)
+
+
 def test_an_unknown_pick_strategy_is_refused():
     from medor_core.types import InvalidDataError
 
@@ -298,6 +355,8 @@ def test_model_choices_parse_per_category_and_a_bad_entry_names_the_field_and_en
         "Shirt": ModelChoice("mujoco", 40, "area", 1.0), "Trousers": ModelChoice("xpbd", 500, "", 0.5)}
     assert parse_model_choices("Shirt=xpbd:500:outward=0.25", "canonicalization_models", rewards=False) == {
         "Shirt": ModelChoice("xpbd", 500, "", 0.25)}
+    assert parse_model_choices("Shirt=xpbd:500:goals=0.5", "canonicalization_models", rewards=False) == {
+        "Shirt": ModelChoice("xpbd", 500, goal_probability=0.5)}
     # and of picks at fold edges, with or without the other options
     assert parse_model_choices("Trousers=xpbd:500:folds=0.5, Shirt=mujoco:40:area:outward=1:folds=1",
                                "flattening_models") == {

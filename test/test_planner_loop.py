@@ -241,6 +241,21 @@ def test_a_mesh_of_a_category_with_its_own_model_asks_for_it_with_its_candidates
     assert default.model == "" and default.num_actions == K + 1
 
 
+def test_a_canonicalization_decision_pulls_towards_the_goal_when_asked():
+    from medor_planner.planner import canonical_goals
+    from test_planner import trousers_sheet
+
+    mesh = dataclasses.replace(trousers_sheet((0.0, 0.3)), stamp_ns=10)
+    loop, _ = make_loop(planner=PlannerConfig(task="canonicalization", sampler=SamplerConfig(
+        num_candidates=K, include_noop=False, goal_probability=1.0)))
+    loop.handle(L.CameraUpdate(CAMERA))
+    [request] = of(loop.handle(L.MeshUpdate(mesh)), L.RequestRollouts)
+    wanted = request.request
+    target = canonical_goals(mesh)[0, wanted.pick_vertices, :2] - wanted.picks[:, :2]
+    np.testing.assert_allclose(wanted.places[:, :2] - wanted.picks[:, :2],
+                               target * (0.2 / np.linalg.norm(target, axis=1, keepdims=True)), atol=1e-6)
+
+
 def test_a_rejected_goal_is_published_and_planned_again_after_the_delay():
     loop, clock = make_loop()
     [goal] = of(loop.handle(answer(start(loop))), L.SendGoal)

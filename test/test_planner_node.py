@@ -304,10 +304,23 @@ def test_fold_parameters_set_the_samplers_fold_picks():
     assert (sampler.fold_probability, sampler.fold_spread_deg) == (0.5, 20.0)
 
 
+def test_goal_probability_sets_the_canonicalization_samplers_pulls_towards_the_goal():
+    from medor_planner.planner_node import PARAMETERS, PlannerNode
+
+    values = {spec.name: spec.default for spec in PARAMETERS}
+    assert PlannerNode.loop_config(values).planner.sampler.goal_probability == 0.0  # none: the paper's pulls
+    values.update(goal_probability=0.5, task="canonicalization", canonicalization_models="Shirt=xpbd:500:goals=1")
+    planner = PlannerNode.loop_config(values).planner
+    assert planner.sampler_for("Trousers").goal_probability == 0.5 and planner.sampler_for("Shirt").goal_probability == 1.0
+    values["task"] = "flattening"  # flattening has no goal to pull towards
+    assert PlannerNode.loop_config(values).planner.sampler_for("Trousers").goal_probability == 0.0
+
+
 @pytest.mark.parametrize("overrides", [
     {},
     {"fold_probability": "0.5", "num_candidates": "40", "max_place_distance": "0.3", "include_noop": "false",
-     "flattening_models": "Trousers=xpbd:500:area:folds=0.5, Shirt=mujoco:40", "canonicalization_models": '""'},
+     "flattening_models": "Trousers=xpbd:500:area:folds=0.5, Shirt=mujoco:40", "canonicalization_models": '""',
+     "goal_probability": "0.25"},
 ])
 def test_the_values_resolved_without_a_node_are_those_the_node_declares(ros_context, overrides):
     """medor-eval says what planner_node plans with from resolve_parameters: the same values, read

@@ -344,7 +344,8 @@ def planner_config(task: str, planner_params: dict) -> PlannerConfig:
 def planned_with(category: str, task: str, method: str, planner_params: dict, settings: EvalSettings) -> str:
     """What planner_node started with the overrides ``planner_params`` (:func:`planner_config`) plans
     the category with: "MODEL, CANDIDATES", for flattening ", REWARD", ", P% outward" when its places
-    are pulled outward and ", P% at folds" when its picks are at fold edges, e.g. "mujoco, 40, area";
+    are pulled outward, ", P% at folds" when its picks are at fold edges and ", P% towards the goal"
+    when its canonicalization pulls head for the goal, e.g. "mujoco, 40, area";
     the results name it, since the shipped per-category table may choose (Random's one candidate
     follows the global shares, not the table's)."""
     planner = planner_config(task, planner_params)
@@ -358,7 +359,8 @@ def planned_with(category: str, task: str, method: str, planner_params: dict, se
     reward = planner.reward_for(category)
     return (f"{model}, {sampler.num_candidates}" + (f", {reward}" if task == "flattening" and method != "random" else "")
             + (f", {sampler.outward_probability:.0%} outward" if sampler.outward_probability > 0 else "")
-            + (f", {sampler.fold_probability:.0%} at folds" if sampler.fold_probability > 0 else ""))
+            + (f", {sampler.fold_probability:.0%} at folds" if sampler.fold_probability > 0 else "")
+            + (f", {sampler.goal_probability:.0%} towards the goal" if sampler.goal_probability > 0 else ""))
 
 
 def run_episode(watcher: Watcher, graph: Graph, episode: Episode, state, out: Path) -> EpisodeResult:

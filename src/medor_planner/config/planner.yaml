@@ -27,6 +27,7 @@ planner_node:
     outward_spread_deg: 45.0     # outward pulls: heading within this of straight away from the centre
     fold_probability: 0.0        # share of picks at fold edges (a layer's free edge), pulled back over the layer
     fold_spread_deg: 45.0        # fold picks: heading within this of straight back over the layer
+    goal_probability: 0.0        # canonicalization: share of pulls towards the picked vertex's place in the goal
     rollouts_service: /medor/predict_rollouts   # /sim/predict_rollouts: the simulator itself (a ceiling)
     method: medor                # carried by goals and /medor/decision
     in_process: false            # true: run the rollout engine here instead of calling dynamics_node

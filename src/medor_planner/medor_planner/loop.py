@@ -43,8 +43,8 @@ from medor_core.types import (
     RolloutResult,
 )
 from medor_core.workspace import WORLD_FRAME
-from medor_planner.planner import Plan, PlannerConfig, best_plan, parse_model_choices, rollout_request
-from medor_planner.sampler import Candidates, SamplerConfig, sample_actions
+from medor_planner.planner import Plan, PlannerConfig, best_plan, parse_model_choices, rollout_request, sample_candidates
+from medor_planner.sampler import Candidates, SamplerConfig
 
 
 class Phase(enum.Enum):
@@ -92,7 +92,8 @@ def loop_config_from_parameters(values: Mapping) -> LoopConfig:
                             outward_probability=values["outward_probability"],
                             outward_spread_deg=values["outward_spread_deg"],
                             fold_probability=values["fold_probability"],
-                            fold_spread_deg=values["fold_spread_deg"])
+                            fold_spread_deg=values["fold_spread_deg"],
+                            goal_probability=values["goal_probability"])
     table = f"{values['task']}_models"
     planner = PlannerConfig(task=values["task"], sampler=sampler, flattening_reward=values["flattening_reward"],
                             coverage_radius=values["coverage_radius"],
@@ -456,7 +457,7 @@ class PlannerLoop:
         resample after the no-op was predicted best)."""
         begin = self.clock()
         planner = self.config.planner
-        candidates = sample_actions(mesh, self.camera, self.rng, planner.sampler_for(mesh.category))
+        candidates = sample_candidates(mesh, self.camera, self.rng, planner)
         request_id = self._next_request
         self._next_request += 1
         model = planner.model_for(mesh.category)

@@ -7,7 +7,8 @@ the mesh's rest (canonical) pose: rotated by each symmetry yaw, laid front up an
 the table (the reference code drops them in the dynamics model at 10 g; pressing flat is the limit
 of that drop, without its cost). ``PlannerConfig.category_models`` gives a garment category its own
 dynamics model and candidate count, for flattening its reward, and its shares of outward pulls and
-of picks at fold edges (``parse_model_choices``: planner_node's ``flattening_models``).
+of picks at fold edges (``parse_model_choices``: planner_node's ``flattening_models``), for
+canonicalization the share of pulls towards the goal (``sample_candidates`` gives the sampler the goal set).
 """
 
 from __future__ import annotations
@@ -51,22 +52,24 @@ class ModelChoice:
     reward: str = ""
     outward_probability: float | None = None
     fold_probability: float | None = None
+    goal_probability: float | None = None
 
 
 #: a table entry's options that set a share of the sampler's draws: option name -> ModelChoice field
-SHARE_OPTIONS = {"outward": "outward_probability", "folds": "fold_probability"}
+SHARE_OPTIONS = {"outward": "outward_probability", "folds": "fold_probability", "goals": "goal_probability"}
 
 
 def parse_model_choices(text: str, field_name: str, rewards: bool = True) -> dict[str, ModelChoice]:
     """``"Shirt=mujoco:40:area:outward=1, Trousers=xpbd:500:folds=0.5"`` (comma-separated
-    ``CATEGORY=MODEL:CANDIDATES[:REWARD][:outward=P][:folds=P]``; "" = none) as {category: ModelChoice}.
+    ``CATEGORY=MODEL:CANDIDATES[:REWARD][:outward=P][:folds=P][:goals=P]``; "" = none) as {category: ModelChoice}.
     REWARD (one of ``FLATTENING_REWARDS``) is allowed only with ``rewards`` (the flattening table: a model
     that ranks is planned with ``area``, one that does not with ``discs``, docs/planning.md);
     ``outward=P`` (P in [0, 1]) pulls that share of the category's places away from the cloth's centre,
-    ``folds=P`` picks that share at fold edges. Raises ValueError naming ``field_name`` and the bad
+    ``folds=P`` picks that share at fold edges, ``goals=P`` pulls that share towards the goal
+    (canonicalization only: flattening ignores it). Raises ValueError naming ``field_name`` and the bad
     entry. (A string rather than a string array: ROS 2 cannot type an empty array given in a parameters
     file.)"""
-    form = "CATEGORY=MODEL:CANDIDATES" + ("[:REWARD]" if rewards else "") + "[:outward=P][:folds=P]"
+    form = "CATEGORY=MODEL:CANDIDATES" + ("[:REWARD]" if rewards else "") + "[:outward=P][:folds=P][:goals=P]"
     choices = {}
     for entry in (item.strip() for item in text.split(",")):
         if not entry:
@@ -122,11 +125,15 @@ class PlannerConfig:
     category_models: Mapping[str, ModelChoice] = field(default_factory=dict)
 
     def sampler_for(self, category: str) -> SamplerConfig:
+        """The category's sampler; pulls towards the goal for canonicalization only (flattening has none)."""
         choice = self.category_models.get(category)
-        if choice is None:
-            return self.sampler
-        shares = {name: getattr(choice, name) for name in SHARE_OPTIONS.values() if getattr(choice, name) is not None}
-        return replace(self.sampler, num_candidates=choice.candidates, **shares)
+        sampler = self.sampler
+        if choice is not None:
+            shares = {name: getattr(choice, name) for name in SHARE_OPTIONS.values() if getattr(choice, name) is not None}
+            sampler = replace(sampler, num_candidates=choice.candidates, **shares)
+        if self.task != "canonicalization" and sampler.goal_probability > 0.0:
+            sampler = replace(sampler, goal_probability=0.0)
+        return sampler
 
     def model_for(self, category: str) -> str:
         """The dynamics model to ask for ("" = the service's default)."""
@@ -186,8 +193,17 @@ def rollout_request(mesh: ClothMesh, candidates: Candidates, model: str = "") ->
                           pick_vertices=candidates.pick_vertices, model=model)
 
 
+def sample_candidates(mesh: ClothMesh, camera: PinholeCamera, rng: np.random.Generator,
+                      config: PlannerConfig) -> Candidates:
+    """The candidates of one decision on ``mesh`` with its category's sampler (the goal set when it pulls
+    towards the goal)."""
+    sampler = config.sampler_for(mesh.category)
+    goals = canonical_goals(mesh) if sampler.goal_probability > 0.0 else None
+    return sample_actions(mesh, camera, rng, sampler, goals)
+
+
 def plan(mesh: ClothMesh, camera: PinholeCamera, predict: Callable[[RolloutRequest], RolloutResult],
          rng: np.random.Generator, config: PlannerConfig = PlannerConfig()) -> Plan:
-    candidates = sample_actions(mesh, camera, rng, config.sampler_for(mesh.category))
+    candidates = sample_candidates(mesh, camera, rng, config)
     return best_plan(mesh, candidates, predict(rollout_request(mesh, candidates, config.model_for(mesh.category))),
                      config)

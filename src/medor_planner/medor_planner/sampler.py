@@ -25,7 +25,11 @@ picks that share at fold edges of the mesh's rendered depth (``fold_edge_pixels`
 a layer lying on other cloth) and pulls each back over its layer (the heading from the drop
 towards the upper layer, turned by up to ``fold_spread_deg``: a flap folded over turns back over its
 fold line), keeping its pull length and lift; a mesh with no fold edge keeps the picks of
-``pick_strategy`` (docs/planning.md "Picks at fold edges").
+``pick_strategy`` (docs/planning.md "Picks at fold edges"). ``goal_probability`` (0 by default; for
+canonicalization, given the goal set) turns that share of the pulls towards where the picked vertex
+lies in the goal nearest the mesh (the one the reward's minimum would take now): the heading
+straight at it, the horizontal length the distance to it up to ``distance_range``'s upper end, the
+lift drawn as for the others (docs/planning.md "Pulls towards the goal").
 """
 
 from __future__ import annotations
@@ -65,6 +69,9 @@ class SamplerConfig:
     # U(-fold_spread_deg, +fold_spread_deg)); 0 = none (and the same draws as before the option)
     fold_probability: float = 0.0
     fold_spread_deg: float = 45.0
+    # share of pulls towards the picked vertex's place in the nearest goal (canonicalization: sample_actions'
+    # goals); 0 = none (and the same draws as before the option)
+    goal_probability: float = 0.0
 
     def __post_init__(self) -> None:
         if self.pick_strategy not in PICK_STRATEGIES:
@@ -73,6 +80,8 @@ class SamplerConfig:
             raise InvalidDataError(f"outward_probability: {self.outward_probability} is not in [0, 1]")
         if not 0.0 <= self.fold_probability <= 1.0:
             raise InvalidDataError(f"fold_probability: {self.fold_probability} is not in [0, 1]")
+        if not 0.0 <= self.goal_probability <= 1.0:
+            raise InvalidDataError(f"goal_probability: {self.goal_probability} is not in [0, 1]")
 
 
 @dataclass(frozen=True, eq=False)
@@ -169,8 +178,26 @@ def _turn_headings(offsets: np.ndarray, which: np.ndarray, headings: np.ndarray)
     offsets[which, 1] = horizontal * np.sin(headings)
 
 
+def _pull_towards_goal(offsets: np.ndarray, picks: np.ndarray, pick_vertices: np.ndarray, positions: np.ndarray,
+                       goals: np.ndarray, rng: np.random.Generator, config: SamplerConfig) -> None:
+    """Turn ``goal_probability`` of ``offsets`` ((n, 3), in place; picks (n, 3) at pick_vertices (n,)) straight
+    at their vertex's place in the goal of ``goals`` ((G, N, 3)) nearest ``positions`` ((N, 3)), the
+    horizontal length the distance to it up to ``distance_range``'s upper end, the lift kept."""
+    towards = rng.random(len(offsets)) < config.goal_probability
+    nearest = int(np.argmin(np.linalg.norm(goals - positions[None], axis=-1).mean(axis=-1)))
+    to_goal = goals[nearest, pick_vertices[towards], :2] - picks[towards, :2]
+    length = np.linalg.norm(to_goal, axis=1)
+    offsets[towards, :2] = to_goal * (np.minimum(length, config.distance_range[1]) / length.clip(1e-9))[:, None]
+
+
 def sample_actions(mesh: ClothMesh, camera: PinholeCamera, rng: np.random.Generator,
-                   config: SamplerConfig = SamplerConfig()) -> Candidates:
+                   config: SamplerConfig = SamplerConfig(), goals: np.ndarray | None = None) -> Candidates:
+    """K candidates (+ the no-op) on ``mesh``; ``goals`` ((G, N, 3), the canonicalization goal set) is
+    needed for ``goal_probability`` > 0 and otherwise unused."""
+    if config.goal_probability > 0.0 and (goals is None or np.shape(goals)[1:] != mesh.positions.shape):
+        raise InvalidDataError(f"goal_probability {config.goal_probability}: needs the goal set of the mesh's "
+                               f"{mesh.num_vertices} vertices (canonicalization), got "
+                               f"{None if goals is None else np.shape(goals)}")
     positions = mesh.positions.astype(np.float64)
     visible = mesh.visibility if mesh.visibility is not None and mesh.visibility.any() else np.ones(len(positions), bool)
     candidates = np.flatnonzero(visible)
@@ -190,6 +217,8 @@ def sample_actions(mesh: ClothMesh, camera: PinholeCamera, rng: np.random.Genera
     offsets = _offsets(rng, picks, positions[candidates, :2].mean(axis=0), config)
     if folds is not None:
         _turn_headings(offsets, folds[0], folds[2])  # back over the layer
+    if config.goal_probability > 0.0:
+        _pull_towards_goal(offsets, picks, nearest, positions, np.asarray(goals, np.float64), rng, config)
     places = picks + offsets
     places[:, :2] = np.clip(places[:, :2], -config.workspace_half_extent, config.workspace_half_extent)
     if config.include_noop:
