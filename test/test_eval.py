@@ -186,11 +186,14 @@ def test_the_results_name_what_planned_from_the_flags_or_the_shipped_table(tmp_p
         graph.start_planner(seed=0)
         return graph.planned_with
 
-    # the shipped table (planner.yaml): Shirt flattens with mujoco, 40 and area; the other categories,
-    # and canonicalization, with XPBD, 500 and discs (docs/planning.md)
+    # the shipped tables (planner.yaml): Shirt flattens with mujoco, 40 and area; the other categories
+    # with XPBD, 500 and discs; canonicalization with XPBD, 500 (docs/planning.md)
     assert planned("Shirt") == "mujoco, 40, area" and planned("Shirt", method="medor") == "mujoco, 40, area"
     assert planned("Skirt") == "xpbd, 500, discs" and planned("Dress") == "xpbd, 500, discs"
     assert planned("Trousers") == "xpbd, 500, discs" and planned("Shirt", task="canonicalization") == "xpbd, 500"
+    # canonicalization: Trousers and Dress pull half their candidates towards the goal
+    assert planned("Trousers", task="canonicalization") == "xpbd, 500, 50% towards the goal"
+    assert planned("Dress", task="canonicalization") == "xpbd, 500, 50% towards the goal"
     # a table given at run time replaces it
     table = {"flattening_models": "Dress=mujoco:40:area, Skirt=mujoco:40"}
     assert planned("Dress", planner_params=table) == "mujoco, 40, area"
@@ -203,10 +206,10 @@ def test_the_results_name_what_planned_from_the_flags_or_the_shipped_table(tmp_p
     assert planned("Dress", planner_params={"flattening_models": "Dress=xpbd:500:folds=0.5"}) == \
         "xpbd, 500, discs, 50% at folds"
     assert planned("Trousers", planner_params={"fold_probability": 1.0}) == "xpbd, 500, discs, 100% at folds"
-    # pulls towards the goal: canonicalization only (flattening has no goal)
+    # pulls towards the goal (for flattening the flat pose fitted to the cloth)
     towards = {"goal_probability": 0.5}
     assert planned("Trousers", task="canonicalization", planner_params=towards) == "xpbd, 500, 50% towards the goal"
-    assert planned("Trousers", planner_params=towards) == "xpbd, 500, discs"
+    assert planned("Trousers", planner_params=towards) == "xpbd, 500, discs, 50% towards the goal"
     assert planned("Shirt", task="canonicalization", planner_params={
         "canonicalization_models": "Shirt=xpbd:500:goals=1"}) == "xpbd, 500, 100% towards the goal"
     # Random's one candidate follows the global shares (its table is cleared)

@@ -235,19 +235,44 @@ def test_goal_pulls_head_straight_at_the_nearest_goal_as_far_as_the_longest_pull
     assert heading_home.mean() == pytest.approx(0.5, abs=0.1)
 
 
-def test_goal_pulls_are_for_canonicalization_only_and_need_the_goal_set():
+def test_flattening_goal_pulls_head_for_the_flat_pose_fitted_where_the_cloth_lies():
+    from medor_planner.planner import ModelChoice, flat_pose_goal, sample_candidates
+
+    laid = trousers_sheet()  # the flat pose itself, then turned by 30 degrees about the vertical and moved
+    turn = np.array([[np.cos(0.5), -np.sin(0.5), 0.0], [np.sin(0.5), np.cos(0.5), 0.0], [0.0, 0.0, 1.0]])
+    moved = dataclasses.replace(laid, positions=(laid.positions @ turn.T + [0.05, -0.03, 0.0]).astype(np.float32))
+    np.testing.assert_allclose(flat_pose_goal(moved)[0], moved.positions, atol=1e-5)  # it lies flat already
+    over = moved.positions * [-1.0, 1.0, 1.0]  # turned over (mirrored): flat as well, and fitted as such
+    np.testing.assert_allclose(flat_pose_goal(dataclasses.replace(moved, positions=over))[0], over, atol=1e-5)
+    # a quarter of the sheet folded over (x > 0.04 before the turn): its goals lie back out beyond the fold
+    flap = laid.positions[:, 0] > 0.04 + 1e-6
+    layered = laid.positions.astype(np.float64).copy()
+    layered[flap, 0] = 0.08 - layered[flap, 0]
+    layered[flap, 2] += 0.006
+    crumpled = dataclasses.replace(moved, positions=(layered @ turn.T + [0.05, -0.03, 0.0]).astype(np.float32))
+    goal = flat_pose_goal(crumpled)[0]
+    unfolding = (goal[:, :2] - crumpled.positions[:, :2]) @ turn[:2, 0]  # along the turned sheet's x axis
+    assert (unfolding[flap] > 0.01).all(), "the flap's goals lie back out beyond the fold"
+    config = PlannerConfig(sampler=SamplerConfig(num_candidates=200, include_noop=False, pick_strategy="bbox",
+                                                 goal_probability=1.0))
+    towards = sample_candidates(crumpled, CAMERA, np.random.default_rng(2), config)
+    target = goal[towards.pick_vertices, :2] - towards.picks[:, :2]
+    far = np.linalg.norm(target, axis=1) > 1e-3
+    moves = towards.places[far, :2] - towards.picks[far, :2]
+    np.testing.assert_allclose(np.linalg.norm(moves, axis=1), np.minimum(np.linalg.norm(target[far], axis=1), 0.2),
+                               atol=1e-6)
+    # a mesh without rest positions (a point-cloud mesh) keeps the sampler's other pulls
+    bare = dataclasses.replace(crumpled, rest_positions=None)
+    plain = sample_actions(bare, CAMERA, np.random.default_rng(2), dataclasses.replace(config.sampler, goal_probability=0.0))
+    np.testing.assert_array_equal(sample_candidates(bare, CAMERA, np.random.default_rng(2), config).places, plain.places)
+    per_category = PlannerConfig(category_models={"Trousers": ModelChoice("xpbd", 20, goal_probability=0.5)})
+    assert per_category.sampler_for("Trousers").goal_probability == 0.5 and per_category.sampler_for("Shirt").goal_probability == 0.0
+
+
+def test_goal_pulls_need_the_goal_set():
     from medor_core.types import InvalidDataError
-    from medor_planner.planner import ModelChoice, sample_candidates
 
     mesh = trousers_sheet((0.1, 0.0))
-    config = PlannerConfig(task="flattening", sampler=SamplerConfig(num_candidates=50, goal_probability=1.0),
-                           category_models={"Shirt": ModelChoice("xpbd", 20, goal_probability=0.5)})
-    assert config.sampler_for("Trousers").goal_probability == 0.0 and config.sampler_for("Shirt").goal_probability == 0.0
-    flattening = sample_candidates(mesh, CAMERA, np.random.default_rng(1), config)
-    plain = sample_actions(mesh, CAMERA, np.random.default_rng(1), SamplerConfig(num_candidates=50))
-    np.testing.assert_array_equal(flattening.places, plain.places)
-    canonicalization = dataclasses.replace(config, task="canonicalization")
-    assert canonicalization.sampler_for("Shirt").goal_probability == 0.5
     with pytest.raises(InvalidDataError, match="goal_probability 1.0: needs the goal set"):
         sample_actions(mesh, CAMERA, np.random.default_rng(1), SamplerConfig(goal_probability=1.0))
     with pytest.raises(InvalidDataError, match="goal_probability"):

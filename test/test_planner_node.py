@@ -304,7 +304,7 @@ def test_fold_parameters_set_the_samplers_fold_picks():
     assert (sampler.fold_probability, sampler.fold_spread_deg) == (0.5, 20.0)
 
 
-def test_goal_probability_sets_the_canonicalization_samplers_pulls_towards_the_goal():
+def test_goal_probability_sets_the_samplers_pulls_towards_the_goal():
     from medor_planner.planner_node import PARAMETERS, PlannerNode
 
     values = {spec.name: spec.default for spec in PARAMETERS}
@@ -312,8 +312,9 @@ def test_goal_probability_sets_the_canonicalization_samplers_pulls_towards_the_g
     values.update(goal_probability=0.5, task="canonicalization", canonicalization_models="Shirt=xpbd:500:goals=1")
     planner = PlannerNode.loop_config(values).planner
     assert planner.sampler_for("Trousers").goal_probability == 0.5 and planner.sampler_for("Shirt").goal_probability == 1.0
-    values["task"] = "flattening"  # flattening has no goal to pull towards
-    assert PlannerNode.loop_config(values).planner.sampler_for("Trousers").goal_probability == 0.0
+    values.update(task="flattening", flattening_models="Dress=xpbd:500:goals=0.25")
+    planner = PlannerNode.loop_config(values).planner
+    assert planner.sampler_for("Trousers").goal_probability == 0.5 and planner.sampler_for("Dress").goal_probability == 0.25
 
 
 @pytest.mark.parametrize("overrides", [

@@ -345,7 +345,7 @@ def planned_with(category: str, task: str, method: str, planner_params: dict, se
     """What planner_node started with the overrides ``planner_params`` (:func:`planner_config`) plans
     the category with: "MODEL, CANDIDATES", for flattening ", REWARD", ", P% outward" when its places
     are pulled outward, ", P% at folds" when its picks are at fold edges and ", P% towards the goal"
-    when its canonicalization pulls head for the goal, e.g. "mujoco, 40, area";
+    when its pulls head for the goal, e.g. "mujoco, 40, area";
     the results name it, since the shipped per-category table may choose (Random's one candidate
     follows the global shares, not the table's)."""
     planner = planner_config(task, planner_params)

@@ -17,7 +17,11 @@ planner_node:
     # plans with mujoco"). Dress, Skirt: ahead after 2 actions but not after 3 ("Paired on fresh
     # states"); Trousers, Jumpsuit: XPBD was ahead
     flattening_models: "Shirt=mujoco:40:area"
-    canonicalization_models: ""
+    # canonicalization: Trousers and Dress pull half their candidates straight towards the goal
+    # (goals=0.5, goal_probability): on 8 fresh test states each (Oracle) NI after 3 0.56 against 0.47
+    # (+0.08 [+0.02, +0.16] paired) and 0.62 against 0.53 (+0.09 [+0.04, +0.15]); Shirt +0.05 and
+    # Skirt +0.06 with intervals reaching below 0 (docs/planning.md, "Pulls towards the goal")
+    canonicalization_models: "Trousers=xpbd:500:goals=0.5, Dress=xpbd:500:goals=0.5"
     seed: 0
     include_noop: true           # the paper adds a no-op; the Random baseline does not
     noop_resamples: 0            # no-op predicted best: sample new candidates this many times first
@@ -27,7 +31,8 @@ planner_node:
     outward_spread_deg: 45.0     # outward pulls: heading within this of straight away from the centre
     fold_probability: 0.0        # share of picks at fold edges (a layer's free edge), pulled back over the layer
     fold_spread_deg: 45.0        # fold picks: heading within this of straight back over the layer
-    goal_probability: 0.0        # canonicalization: share of pulls towards the picked vertex's place in the goal
+    goal_probability: 0.0        # share of pulls towards the picked vertex's place in the goal (canonicalization:
+                                 # the nearest goal; flattening: the flat pose fitted to where the cloth lies)
     rollouts_service: /medor/predict_rollouts   # /sim/predict_rollouts: the simulator itself (a ceiling)
     method: medor                # carried by goals and /medor/decision
     in_process: false            # true: run the rollout engine here instead of calling dynamics_node

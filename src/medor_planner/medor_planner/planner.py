@@ -7,8 +7,9 @@ the mesh's rest (canonical) pose: rotated by each symmetry yaw, laid front up an
 the table (the reference code drops them in the dynamics model at 10 g; pressing flat is the limit
 of that drop, without its cost). ``PlannerConfig.category_models`` gives a garment category its own
 dynamics model and candidate count, for flattening its reward, and its shares of outward pulls and
-of picks at fold edges (``parse_model_choices``: planner_node's ``flattening_models``), for
-canonicalization the share of pulls towards the goal (``sample_candidates`` gives the sampler the goal set).
+of picks at fold edges (``parse_model_choices``: planner_node's ``flattening_models``), and the share
+of pulls towards the goal (``sample_candidates`` gives the sampler the goal: for canonicalization the
+goal set, for flattening the flat pose laid where the cloth lies, ``flat_pose_goal``).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from dataclasses import dataclass, field, replace
 from typing import Callable, Mapping
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from medor_core.camera import PinholeCamera
 from medor_core.canonical import lying_pose, symmetry_yaws
@@ -66,7 +68,7 @@ def parse_model_choices(text: str, field_name: str, rewards: bool = True) -> dic
     that ranks is planned with ``area``, one that does not with ``discs``, docs/planning.md);
     ``outward=P`` (P in [0, 1]) pulls that share of the category's places away from the cloth's centre,
     ``folds=P`` picks that share at fold edges, ``goals=P`` pulls that share towards the goal
-    (canonicalization only: flattening ignores it). Raises ValueError naming ``field_name`` and the bad
+    (``sample_candidates``). Raises ValueError naming ``field_name`` and the bad
     entry. (A string rather than a string array: ROS 2 cannot type an empty array given in a parameters
     file.)"""
     form = "CATEGORY=MODEL:CANDIDATES" + ("[:REWARD]" if rewards else "") + "[:outward=P][:folds=P][:goals=P]"
@@ -125,15 +127,11 @@ class PlannerConfig:
     category_models: Mapping[str, ModelChoice] = field(default_factory=dict)
 
     def sampler_for(self, category: str) -> SamplerConfig:
-        """The category's sampler; pulls towards the goal for canonicalization only (flattening has none)."""
         choice = self.category_models.get(category)
-        sampler = self.sampler
-        if choice is not None:
-            shares = {name: getattr(choice, name) for name in SHARE_OPTIONS.values() if getattr(choice, name) is not None}
-            sampler = replace(sampler, num_candidates=choice.candidates, **shares)
-        if self.task != "canonicalization" and sampler.goal_probability > 0.0:
-            sampler = replace(sampler, goal_probability=0.0)
-        return sampler
+        if choice is None:
+            return self.sampler
+        shares = {name: getattr(choice, name) for name in SHARE_OPTIONS.values() if getattr(choice, name) is not None}
+        return replace(self.sampler, num_candidates=choice.candidates, **shares)
 
     def model_for(self, category: str) -> str:
         """The dynamics model to ask for ("" = the service's default)."""
@@ -166,6 +164,27 @@ def canonical_goals(mesh: ClothMesh) -> np.ndarray:
     return goals
 
 
+def flat_pose_goal(mesh: ClothMesh) -> np.ndarray:
+    """(1, N, 3): the garment's flat pose (its rest pose laid front up and pressed flat, as a goal of
+    ``canonical_goals``) turned about the vertical, or turned over, and moved to fit the mesh's present
+    horizontal positions best (least squares; the face-down fit counts as well: flattening does not
+    care which side is up). Needs ``rest_positions``."""
+    if mesh.rest_positions is None:
+        raise InvalidDataError("a flat pose to pull towards needs the mesh's rest_positions")
+    flat = lying_pose(mesh.rest_positions)
+    flat[:, 2] = GOAL_HEIGHT_M
+    present = mesh.positions.astype(np.float64)
+    present_xy = present - [*present[:, :2].mean(axis=0), 0.0]
+    flat_xy = flat - [*flat[:, :2].mean(axis=0), 0.0]
+    present_xy[:, 2] = flat_xy[:, 2] = 0.0
+    # the best rotation of the horizontal plane onto itself: about the vertical, or by half a turn about a
+    # horizontal axis (the garment turned over)
+    rotation, _ = Rotation.align_vectors(present_xy, flat_xy)
+    fitted = flat_xy @ rotation.as_matrix().T + [*present[:, :2].mean(axis=0), 0.0]
+    fitted[:, 2] = GOAL_HEIGHT_M
+    return fitted[None]
+
+
 def score(final_positions: np.ndarray, task: str, mesh: ClothMesh, config: PlannerConfig) -> np.ndarray:
     """(K,) rewards of (K, N, 3) predicted final meshes."""
     if task == "flattening":
@@ -195,10 +214,19 @@ def rollout_request(mesh: ClothMesh, candidates: Candidates, model: str = "") ->
 
 def sample_candidates(mesh: ClothMesh, camera: PinholeCamera, rng: np.random.Generator,
                       config: PlannerConfig) -> Candidates:
-    """The candidates of one decision on ``mesh`` with its category's sampler (the goal set when it pulls
-    towards the goal)."""
+    """The candidates of one decision on ``mesh`` with its category's sampler. Pulls towards the goal head
+    for the canonicalization goal set, or for flattening the flat pose fitted to where the cloth lies
+    (``flat_pose_goal``); a flattening mesh without rest_positions (a point-cloud mesh without canonical
+    coordinates) gets the sampler's other pulls instead."""
     sampler = config.sampler_for(mesh.category)
-    goals = canonical_goals(mesh) if sampler.goal_probability > 0.0 else None
+    goals = None
+    if sampler.goal_probability > 0.0:
+        if config.task == "canonicalization":
+            goals = canonical_goals(mesh)
+        elif mesh.rest_positions is not None:
+            goals = flat_pose_goal(mesh)
+        else:
+            sampler = replace(sampler, goal_probability=0.0)
     return sample_actions(mesh, camera, rng, sampler, goals)
 
 

@@ -76,15 +76,14 @@ PARAMETERS = [
     ParameterSpec("task", "flattening", "flattening or canonicalization", choices=TASKS),
     ParameterSpec("num_candidates", 500, "sampled actions per decision (paper: 500), plus a no-op", low=1, high=4096,
                   read_only=False),
-    ParameterSpec("flattening_models", "", "flattening: CATEGORY=MODEL:CANDIDATES[:REWARD][:outward=P][:folds=P] "
+    ParameterSpec("flattening_models", "", "flattening: CATEGORY=MODEL:CANDIDATES[:REWARD][:outward=P][:folds=P][:goals=P] "
                   "entries, comma-separated (e.g. Skirt=mujoco:40:area): that category's meshes are rolled out with "
                   "that dynamics model (dynamics_node's model or extra_models) and that many candidates, scored with "
                   "that reward (default flattening_reward), with that share of its places pulled outward (default "
-                  "outward_probability) and of its picks at fold edges (default fold_probability); other "
-                  "categories: dynamics_node's model, num_candidates, flattening_reward, outward_probability and "
-                  "fold_probability"),
-    ParameterSpec("canonicalization_models", "", "canonicalization: as flattening_models, without a reward, and with "
-                  "goals=P: that share of its pulls towards the goal (default goal_probability)"),
+                  "outward_probability), of its picks at fold edges (default fold_probability) and of its pulls "
+                  "towards the goal (default goal_probability); other categories: dynamics_node's model, "
+                  "num_candidates, flattening_reward, outward_probability, fold_probability and goal_probability"),
+    ParameterSpec("canonicalization_models", "", "canonicalization: as flattening_models, without a reward"),
     ParameterSpec("seed", 0, "seed of the action sampler", low=0, high=2**32 - 1),
     ParameterSpec("flattening_reward", "discs", "flattening reward: discs (paper: a disc per vertex) or area (the "
                   "area of the predicted mesh's triangles, the evaluation's metric)", choices=FLATTENING_REWARDS),
@@ -108,9 +107,10 @@ PARAMETERS = [
                   "(0: none)", low=0.0, high=1.0),
     ParameterSpec("fold_spread_deg", SamplerConfig.fold_spread_deg, "fold picks: the heading's largest turn from "
                   "straight back over the layer, degrees", low=0.0, high=180.0),
-    ParameterSpec("goal_probability", SamplerConfig.goal_probability, "canonicalization: share of pulls straight "
-                  "towards the picked vertex's place in the nearest goal, as far as max_place_distance (0: none; "
-                  "flattening ignores it)", low=0.0, high=1.0),
+    ParameterSpec("goal_probability", SamplerConfig.goal_probability, "share of pulls straight towards the picked "
+                  "vertex's place in the goal, as far as max_place_distance: for canonicalization the nearest goal, "
+                  "for flattening the flat pose fitted to where the cloth lies (meshes with rest positions; 0: none)",
+                  low=0.0, high=1.0),
     ParameterSpec("rollouts_service", PREDICT_ROLLOUTS_SERVICE,
                   "the dynamics service: /medor/predict_rollouts, or /sim/predict_rollouts (the simulator: a ceiling)"),
     ParameterSpec("method", "medor", "method name carried by goals and decisions (medor, oracle, vcd, ...)"),
@@ -189,7 +189,7 @@ class PlannerNode(Node):
                          + (f", {choice.fold_probability:.0%} of its picks at fold edges"
                             if choice.fold_probability is not None else "")
                          + (f", {choice.goal_probability:.0%} of its pulls towards the goal"
-                            if choice.goal_probability is not None and values["task"] == "canonicalization" else "")
+                            if choice.goal_probability is not None else "")
                          for category, choice in category_models.items())
         self.get_logger().info(f"planning {values['task']} on {values['mesh_topic']} with "
                                f"{values['num_candidates']} candidates{chosen}"
@@ -198,7 +198,7 @@ class PlannerNode(Node):
                                + (f", {values['fold_probability']:.0%} of the picks at fold edges"
                                   if values["fold_probability"] > 0 else "")
                                + (f", {values['goal_probability']:.0%} of the pulls towards the goal"
-                                  if values["goal_probability"] > 0 and values["task"] == "canonicalization" else "")
+                                  if values["goal_probability"] > 0 else "")
                                + (" (dry run)" if values["dry_run"] else ""))
 
     @staticmethod

@@ -25,9 +25,10 @@ picks that share at fold edges of the mesh's rendered depth (``fold_edge_pixels`
 a layer lying on other cloth) and pulls each back over its layer (the heading from the drop
 towards the upper layer, turned by up to ``fold_spread_deg``: a flap folded over turns back over its
 fold line), keeping its pull length and lift; a mesh with no fold edge keeps the picks of
-``pick_strategy`` (docs/planning.md "Picks at fold edges"). ``goal_probability`` (0 by default; for
-canonicalization, given the goal set) turns that share of the pulls towards where the picked vertex
-lies in the goal nearest the mesh (the one the reward's minimum would take now): the heading
+``pick_strategy`` (docs/planning.md "Picks at fold edges"). ``goal_probability`` (0 by default; given a goal
+set: canonicalization's, or for flattening the flat pose laid where the cloth lies) turns that share of
+the pulls towards where the picked vertex lies in the goal nearest the mesh (for canonicalization the
+one the reward's minimum would take now): the heading
 straight at it, the horizontal length the distance to it up to ``distance_range``'s upper end, the
 lift drawn as for the others (docs/planning.md "Pulls towards the goal").
 """
@@ -69,8 +70,8 @@ class SamplerConfig:
     # U(-fold_spread_deg, +fold_spread_deg)); 0 = none (and the same draws as before the option)
     fold_probability: float = 0.0
     fold_spread_deg: float = 45.0
-    # share of pulls towards the picked vertex's place in the nearest goal (canonicalization: sample_actions'
-    # goals); 0 = none (and the same draws as before the option)
+    # share of pulls towards the picked vertex's place in the nearest goal (sample_actions' goals); 0 = none
+    # (and the same draws as before the option)
     goal_probability: float = 0.0
 
     def __post_init__(self) -> None:
@@ -192,11 +193,12 @@ def _pull_towards_goal(offsets: np.ndarray, picks: np.ndarray, pick_vertices: np
 
 def sample_actions(mesh: ClothMesh, camera: PinholeCamera, rng: np.random.Generator,
                    config: SamplerConfig = SamplerConfig(), goals: np.ndarray | None = None) -> Candidates:
-    """K candidates (+ the no-op) on ``mesh``; ``goals`` ((G, N, 3), the canonicalization goal set) is
-    needed for ``goal_probability`` > 0 and otherwise unused."""
+    """K candidates (+ the no-op) on ``mesh``; ``goals`` ((G, N, 3): poses of the mesh's vertices to pull
+    towards, e.g. the canonicalization goal set) is needed for ``goal_probability`` > 0 and otherwise
+    unused."""
     if config.goal_probability > 0.0 and (goals is None or np.shape(goals)[1:] != mesh.positions.shape):
         raise InvalidDataError(f"goal_probability {config.goal_probability}: needs the goal set of the mesh's "
-                               f"{mesh.num_vertices} vertices (canonicalization), got "
+                               f"{mesh.num_vertices} vertices, got "
                                f"{None if goals is None else np.shape(goals)}")
     positions = mesh.positions.astype(np.float64)
     visible = mesh.visibility if mesh.visibility is not None and mesh.visibility.any() else np.ones(len(positions), bool)
