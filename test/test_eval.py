@@ -186,11 +186,13 @@ def test_the_results_name_what_planned_from_the_flags_or_the_shipped_table(tmp_p
         graph.start_planner(seed=0)
         return graph.planned_with
 
-    # the shipped tables (planner.yaml): Shirt flattens with mujoco, 40 and area; the other categories
-    # with XPBD, 500 and discs; canonicalization with XPBD, 500 (docs/planning.md)
+    # the shipped tables (planner.yaml): Shirt flattens with mujoco, 40 and area, Trousers pulls half its
+    # candidates towards its flat pose; the other categories with XPBD, 500 and discs; canonicalization
+    # with XPBD, 500, Trousers and Dress half towards the goal (docs/planning.md)
     assert planned("Shirt") == "mujoco, 40, area" and planned("Shirt", method="medor") == "mujoco, 40, area"
     assert planned("Skirt") == "xpbd, 500, discs" and planned("Dress") == "xpbd, 500, discs"
-    assert planned("Trousers") == "xpbd, 500, discs" and planned("Shirt", task="canonicalization") == "xpbd, 500"
+    assert planned("Trousers") == "xpbd, 500, discs, 50% towards the goal"
+    assert planned("Shirt", task="canonicalization") == "xpbd, 500"
     # canonicalization: Trousers and Dress pull half their candidates towards the goal
     assert planned("Trousers", task="canonicalization") == "xpbd, 500, 50% towards the goal"
     assert planned("Dress", task="canonicalization") == "xpbd, 500, 50% towards the goal"
@@ -199,17 +201,19 @@ def test_the_results_name_what_planned_from_the_flags_or_the_shipped_table(tmp_p
     assert planned("Dress", planner_params=table) == "mujoco, 40, area"
     assert planned("Skirt", planner_params=table) == "mujoco, 40, discs"
     assert planned("Shirt", planner_params=table) == "xpbd, 500, discs"
-    assert planned("Trousers", planner_params={"flattening_reward": "area"}) == "xpbd, 500, area"
+    assert planned("Jumpsuit", planner_params={"flattening_reward": "area"}) == "xpbd, 500, area"
     assert planned("Dress", planner_params={"flattening_models": "Dress=xpbd:500:outward=1"}) == \
         "xpbd, 500, discs, 100% outward"
-    assert planned("Trousers", planner_params={"outward_probability": 0.5}) == "xpbd, 500, discs, 50% outward"
+    assert planned("Jumpsuit", planner_params={"outward_probability": 0.5}) == "xpbd, 500, discs, 50% outward"
+    assert planned("Trousers", planner_params={"outward_probability": 0.5}) == \
+        "xpbd, 500, discs, 50% outward, 50% towards the goal"
     assert planned("Dress", planner_params={"flattening_models": "Dress=xpbd:500:folds=0.5"}) == \
         "xpbd, 500, discs, 50% at folds"
-    assert planned("Trousers", planner_params={"fold_probability": 1.0}) == "xpbd, 500, discs, 100% at folds"
+    assert planned("Jumpsuit", planner_params={"fold_probability": 1.0}) == "xpbd, 500, discs, 100% at folds"
     # pulls towards the goal (for flattening the flat pose fitted to the cloth)
     towards = {"goal_probability": 0.5}
     assert planned("Trousers", task="canonicalization", planner_params=towards) == "xpbd, 500, 50% towards the goal"
-    assert planned("Trousers", planner_params=towards) == "xpbd, 500, discs, 50% towards the goal"
+    assert planned("Jumpsuit", planner_params=towards) == "xpbd, 500, discs, 50% towards the goal"
     assert planned("Shirt", task="canonicalization", planner_params={
         "canonicalization_models": "Shirt=xpbd:500:goals=1"}) == "xpbd, 500, 100% towards the goal"
     # Random's one candidate follows the global shares (its table is cleared)

@@ -203,8 +203,9 @@ def trousers_sheet(shift: tuple[float, float] = (0.0, 0.0)) -> ClothMesh:
     rest = sheet.positions[:, [0, 2, 1]] + [0.0, 0.0, 0.1]  # standing in the x-z plane, as a rest pose does
     goal = canonical_goals(ClothMesh(positions=sheet.positions, faces=sheet.faces, rest_positions=rest,
                                      category="Trousers"))[0]
+    canonical = (rest - rest.min(axis=0)) / np.ptp(rest, axis=0).clip(1e-9)  # where each vertex belongs
     return ClothMesh(positions=(goal + [*shift, 0.0]).astype(np.float32), faces=sheet.faces,
-                     rest_positions=rest, category="Trousers")
+                     rest_positions=rest, canonical_coords=canonical.astype(np.float32), category="Trousers")
 
 
 def test_goal_pulls_head_straight_at_the_nearest_goal_as_far_as_the_longest_pull():
@@ -261,10 +262,14 @@ def test_flattening_goal_pulls_head_for_the_flat_pose_fitted_where_the_cloth_lie
     moves = towards.places[far, :2] - towards.picks[far, :2]
     np.testing.assert_allclose(np.linalg.norm(moves, axis=1), np.minimum(np.linalg.norm(target[far], axis=1), 0.2),
                                atol=1e-6)
-    # a mesh without rest positions (a point-cloud mesh) keeps the sampler's other pulls
-    bare = dataclasses.replace(crumpled, rest_positions=None)
-    plain = sample_actions(bare, CAMERA, np.random.default_rng(2), dataclasses.replace(config.sampler, goal_probability=0.0))
-    np.testing.assert_array_equal(sample_candidates(bare, CAMERA, np.random.default_rng(2), config).places, plain.places)
+    # a mesh without canonical coordinates (the point-cloud mesh: its rest pose is its present shape) or
+    # without rest positions keeps the sampler's other pulls
+    plain_config = dataclasses.replace(config.sampler, goal_probability=0.0)
+    for bare in (dataclasses.replace(crumpled, canonical_coords=None, rest_positions=crumpled.positions.copy()),
+                 dataclasses.replace(crumpled, rest_positions=None)):
+        plain = sample_actions(bare, CAMERA, np.random.default_rng(2), plain_config)
+        np.testing.assert_array_equal(sample_candidates(bare, CAMERA, np.random.default_rng(2), config).places,
+                                      plain.places)
     per_category = PlannerConfig(category_models={"Trousers": ModelChoice("xpbd", 20, goal_probability=0.5)})
     assert per_category.sampler_for("Trousers").goal_probability == 0.5 and per_category.sampler_for("Shirt").goal_probability == 0.0
 

@@ -15,8 +15,10 @@ planner_node:
     # states (Oracle) mujoco 0.53 against XPBD's 0.21 after 3 actions, +0.32 [+0.14, +0.51] paired;
     # from MEDOR's perceived meshes level, at 5-7x XPBD's rollout time (docs/planning.md, "Shirt
     # plans with mujoco"). Dress, Skirt: ahead after 2 actions but not after 3 ("Paired on fresh
-    # states"); Trousers, Jumpsuit: XPBD was ahead
-    flattening_models: "Shirt=mujoco:40:area"
+    # states"); Trousers, Jumpsuit: XPBD was ahead. Trousers pulls half its candidates towards its flat
+    # pose fitted to where the cloth lies (goals=0.5, goal_probability): on 8 fresh test states 0.35
+    # against 0.25 after 3, +0.10 [+0.01, +0.19] paired (docs/planning.md, "Pulls towards the goal")
+    flattening_models: "Shirt=mujoco:40:area, Trousers=xpbd:500:goals=0.5"
     # canonicalization: Trousers and Dress pull half their candidates straight towards the goal
     # (goals=0.5, goal_probability): on 8 fresh test states each (Oracle) NI after 3 0.56 against 0.47
     # (+0.08 [+0.02, +0.16] paired) and 0.62 against 0.53 (+0.09 [+0.04, +0.15]); Shirt +0.05 and

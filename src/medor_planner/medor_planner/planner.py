@@ -216,14 +216,14 @@ def sample_candidates(mesh: ClothMesh, camera: PinholeCamera, rng: np.random.Gen
                       config: PlannerConfig) -> Candidates:
     """The candidates of one decision on ``mesh`` with its category's sampler. Pulls towards the goal head
     for the canonicalization goal set, or for flattening the flat pose fitted to where the cloth lies
-    (``flat_pose_goal``); a flattening mesh without rest_positions (a point-cloud mesh without canonical
-    coordinates) gets the sampler's other pulls instead."""
+    (``flat_pose_goal``); a flattening mesh without canonical coordinates (the VCD-style point-cloud mesh,
+    whose rest pose is only its present shape) or rest positions gets the sampler's other pulls instead."""
     sampler = config.sampler_for(mesh.category)
     goals = None
     if sampler.goal_probability > 0.0:
         if config.task == "canonicalization":
             goals = canonical_goals(mesh)
-        elif mesh.rest_positions is not None:
+        elif mesh.rest_positions is not None and mesh.canonical_coords is not None:
             goals = flat_pose_goal(mesh)
         else:
             sampler = replace(sampler, goal_probability=0.0)
