@@ -168,7 +168,8 @@ def flat_pose_goal(mesh: ClothMesh) -> np.ndarray:
     """(1, N, 3): the garment's flat pose (its rest pose laid front up and pressed flat, as a goal of
     ``canonical_goals``) turned about the vertical, or turned over, and moved to fit the mesh's present
     horizontal positions best (least squares; the face-down fit counts as well: flattening does not
-    care which side is up). Needs ``rest_positions``."""
+    care which side is up). Needs ``rest_positions`` in the garment's rest pose (``sample_candidates``
+    asks for canonical coordinates too)."""
     if mesh.rest_positions is None:
         raise InvalidDataError("a flat pose to pull towards needs the mesh's rest_positions")
     flat = lying_pose(mesh.rest_positions)

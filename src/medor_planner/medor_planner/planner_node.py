@@ -109,7 +109,7 @@ PARAMETERS = [
                   "straight back over the layer, degrees", low=0.0, high=180.0),
     ParameterSpec("goal_probability", SamplerConfig.goal_probability, "share of pulls straight towards the picked "
                   "vertex's place in the goal, as far as max_place_distance: for canonicalization the nearest goal, "
-                  "for flattening the flat pose fitted to where the cloth lies (meshes with rest positions; 0: none)",
+                  "for flattening the flat pose fitted to where the cloth lies (meshes with canonical coordinates; 0: none)",
                   low=0.0, high=1.0),
     ParameterSpec("rollouts_service", PREDICT_ROLLOUTS_SERVICE,
                   "the dynamics service: /medor/predict_rollouts, or /sim/predict_rollouts (the simulator: a ceiling)"),

@@ -25,12 +25,12 @@ picks that share at fold edges of the mesh's rendered depth (``fold_edge_pixels`
 a layer lying on other cloth) and pulls each back over its layer (the heading from the drop
 towards the upper layer, turned by up to ``fold_spread_deg``: a flap folded over turns back over its
 fold line), keeping its pull length and lift; a mesh with no fold edge keeps the picks of
-``pick_strategy`` (docs/planning.md "Picks at fold edges"). ``goal_probability`` (0 by default; given a goal
-set: canonicalization's, or for flattening the flat pose laid where the cloth lies) turns that share of
-the pulls towards where the picked vertex lies in the goal nearest the mesh (for canonicalization the
-one the reward's minimum would take now): the heading
-straight at it, the horizontal length the distance to it up to ``distance_range``'s upper end, the
-lift drawn as for the others (docs/planning.md "Pulls towards the goal").
+``pick_strategy`` (docs/planning.md "Picks at fold edges"). ``goal_probability`` (0 by default;
+given a goal set: canonicalization's, or for flattening the flat pose laid where the cloth lies)
+turns that share of the pulls towards where the picked vertex lies in the goal nearest the mesh (for
+canonicalization the one the reward's minimum would take now): the heading straight at it, the
+horizontal length the distance to it up to ``distance_range``'s upper end, the lift drawn as for
+the others (docs/planning.md "Pulls towards the goal").
 """
 
 from __future__ import annotations
