@@ -159,9 +159,14 @@ def canonical_goals(mesh: ClothMesh) -> np.ndarray:
     """(order, N, 3) goal set from the mesh's rest pose and category (symmetry order, paper Table 6)."""
     if mesh.rest_positions is None or not mesh.category:
         raise InvalidDataError("canonicalization needs the mesh's rest_positions and category")
-    goals = np.stack([lying_pose(mesh.rest_positions, yaw) for yaw in symmetry_yaws(mesh.category)])
-    goals[..., 2] = GOAL_HEIGHT_M
-    return goals
+    return np.stack([_pressed_flat(mesh.rest_positions, yaw) for yaw in symmetry_yaws(mesh.category)])
+
+
+def _pressed_flat(rest_positions: np.ndarray, yaw: float = 0.0) -> np.ndarray:
+    """(N, 3): the rest pose turned by ``yaw``, laid front up at the table's origin and pressed flat."""
+    laid = lying_pose(rest_positions, yaw)
+    laid[:, 2] = GOAL_HEIGHT_M
+    return laid
 
 
 def flat_pose_goal(mesh: ClothMesh) -> np.ndarray:
@@ -172,17 +177,17 @@ def flat_pose_goal(mesh: ClothMesh) -> np.ndarray:
     asks for canonical coordinates too)."""
     if mesh.rest_positions is None:
         raise InvalidDataError("a flat pose to pull towards needs the mesh's rest_positions")
-    flat = lying_pose(mesh.rest_positions)
-    flat[:, 2] = GOAL_HEIGHT_M
+    flat = _pressed_flat(mesh.rest_positions)
     present = mesh.positions.astype(np.float64)
-    present_xy = present - [*present[:, :2].mean(axis=0), 0.0]
-    flat_xy = flat - [*flat[:, :2].mean(axis=0), 0.0]
-    present_xy[:, 2] = flat_xy[:, 2] = 0.0
+    centre = present[:, :2].mean(axis=0)
+    present_xy, flat_xy = np.zeros_like(present), np.zeros_like(flat)  # centred, in the plane z = 0
+    present_xy[:, :2] = present[:, :2] - centre
+    flat_xy[:, :2] = flat[:, :2] - flat[:, :2].mean(axis=0)
     # the best rotation of the horizontal plane onto itself: about the vertical, or by half a turn about a
     # horizontal axis (the garment turned over)
     rotation, _ = Rotation.align_vectors(present_xy, flat_xy)
-    fitted = flat_xy @ rotation.as_matrix().T + [*present[:, :2].mean(axis=0), 0.0]
-    fitted[:, 2] = GOAL_HEIGHT_M
+    fitted = flat.copy()
+    fitted[:, :2] = (flat_xy @ rotation.as_matrix().T)[:, :2] + centre
     return fitted[None]
 
 
