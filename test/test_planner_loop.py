@@ -192,8 +192,11 @@ def test_a_vanished_dynamics_service_ends_the_wait_and_its_return_restarts_plann
     assert loop.phase == L.Phase.WAITING_FOR_MESH and any("vanished" in c.text for c in of(commands, L.Log))
     clock.now += 2.0
     assert of(loop.handle(L.Tick()), L.RequestRollouts) == []  # still gone
-    [again] = of(loop.handle(L.PeersChanged(dynamics_available=True, executor_available=True)), L.RequestRollouts)
+    commands = loop.handle(L.PeersChanged(dynamics_available=True, executor_available=True))
+    assert [c.text for c in of(commands, L.Log)] == ["the dynamics service is available"]
+    [again] = of(commands, L.RequestRollouts)
     assert again.request.mesh.stamp_ns == 10
+    assert of(loop.handle(L.PeersChanged(dynamics_available=True, executor_available=True)), L.Log) == []  # said once
 
 
 def test_a_vanished_executor_loses_the_goal_and_the_loop_plans_again_when_it_is_back():
@@ -207,7 +210,9 @@ def test_a_vanished_executor_loses_the_goal_and_the_loop_plans_again_when_it_is_
                                       PickPlaceResult(PickPlaceOutcome.SUCCEEDED))) == []  # too late: ignored
     clock.now += 2.0
     assert of(loop.handle(L.Tick()), L.RequestRollouts) == []
-    assert of(loop.handle(L.PeersChanged(True, True)), L.RequestRollouts)
+    commands = loop.handle(L.PeersChanged(True, True))
+    assert [c.text for c in of(commands, L.Log)] == ["the pick-and-place executor is available"]
+    assert of(commands, L.RequestRollouts)
 
 
 def test_a_goal_that_hears_nothing_is_canceled_and_planned_again():

@@ -59,9 +59,15 @@ def test_replaying_a_recorded_graph_into_the_planner_reproduces_its_decisions(tm
         listening = lambda: all(any(i.node_name == "planner_node"  # noqa: E731
                                     for i in node.get_subscriptions_info_by_topic(t)) for t in inputs)
         assert spin_until(executor, listening, 60.0), planner.tail()
-        assert spin_until(executor, lambda: "dynamics_node" in node.get_node_names(), 60.0), dynamics.tail()
+        # The planner keeps only the newest mesh: were it not ready for the first replayed one (its own
+        # client yet to find the rollouts service), the second, played 1 s later, would take its place
+        # and every decision would shift by one. So the replay starts once the planner says it is ready,
+        # and its publishers get 2 s to match the planner's subscriptions before the first message.
+        assert spin_until(executor, lambda: "the dynamics service is available" in planner.log.read_text(), 60.0), \
+            planner.tail() + dynamics.tail()
         replay = subprocess.Popen([sys.executable, "-m", "medor_bringup.replay", str(tmp_path / "run" / "bag"),
-                                   "--topics", *inputs], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                                   "--topics", *inputs, "--start-delay", "2.0"],
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         spin_until(executor, lambda: len(replayed) >= 2 and replay.poll() is not None, 120.0)
         replay_output = stop_process(replay)
     finally:

@@ -373,8 +373,13 @@ class PlannerLoop:
         commands = []
         if self.dynamics_available and not event.dynamics_available:
             commands.append(Log("warning", "the dynamics service vanished"))
-        if self.executor_available and not event.executor_available and not self.config.dry_run:
-            commands.append(Log("warning", "the pick-and-place executor vanished"))
+        elif event.dynamics_available and not self.dynamics_available:
+            commands.append(Log("info", "the dynamics service is available"))
+        if not self.config.dry_run:
+            if self.executor_available and not event.executor_available:
+                commands.append(Log("warning", "the pick-and-place executor vanished"))
+            elif event.executor_available and not self.executor_available:
+                commands.append(Log("info", "the pick-and-place executor is available"))
         self.dynamics_available = event.dynamics_available
         self.executor_available = event.executor_available or self.config.dry_run
         if self.phase == Phase.WAITING_FOR_ROLLOUTS and not self.dynamics_available:
