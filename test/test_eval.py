@@ -192,6 +192,9 @@ def test_the_results_name_what_planned_from_the_flags_or_the_shipped_table(tmp_p
     assert planned("Shirt") == "mujoco, 40, area" and planned("Shirt", method="medor") == "mujoco, 40, area"
     assert planned("Skirt") == "xpbd, 500, discs" and planned("Dress") == "xpbd, 500, discs"
     assert planned("Trousers") == "xpbd, 500, discs, 50% towards the goal"
+    # the VCD-style point-cloud mesh has no flat pose to fit: its flattening draws that share as other pulls
+    assert planned("Trousers", method="vcd") == "xpbd, 500, discs"
+    assert planned("Trousers", method="vcd", task="canonicalization") == "xpbd, 500, 50% towards the goal"
     assert planned("Shirt", task="canonicalization") == "xpbd, 500"
     # canonicalization: Trousers and Dress pull half their candidates towards the goal
     assert planned("Trousers", task="canonicalization") == "xpbd, 500, 50% towards the goal"

@@ -348,7 +348,9 @@ def planned_with(category: str, task: str, method: str, planner_params: dict, se
     are pulled outward, ", P% at folds" when its picks are at fold edges and ", P% towards the goal"
     when its pulls head for the goal, e.g. "mujoco, 40, area";
     the results name it, since the shipped per-category table may choose (Random's one candidate
-    follows the global shares, not the table's)."""
+    follows the global shares, not the table's). The VCD-style flattening rows never say "towards the
+    goal": their point-cloud mesh has no canonical coordinates to fit a flat pose to, so that share
+    is drawn as the other pulls (``planner.sample_candidates``)."""
     planner = planner_config(task, planner_params)
     if method == "ceiling":
         model = "the simulator"
@@ -361,7 +363,8 @@ def planned_with(category: str, task: str, method: str, planner_params: dict, se
     return (f"{model}, {sampler.num_candidates}" + (f", {reward}" if task == "flattening" and method != "random" else "")
             + (f", {sampler.outward_probability:.0%} outward" if sampler.outward_probability > 0 else "")
             + (f", {sampler.fold_probability:.0%} at folds" if sampler.fold_probability > 0 else "")
-            + (f", {sampler.goal_probability:.0%} towards the goal" if sampler.goal_probability > 0 else ""))
+            + (f", {sampler.goal_probability:.0%} towards the goal"
+               if sampler.goal_probability > 0 and not (method == "vcd" and task == "flattening") else ""))
 
 
 def run_episode(watcher: Watcher, graph: Graph, episode: Episode, state, out: Path) -> EpisodeResult:
