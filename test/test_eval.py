@@ -217,6 +217,8 @@ def test_the_results_name_what_planned_from_the_flags_or_the_shipped_table(tmp_p
     towards = {"goal_probability": 0.5}
     assert planned("Trousers", task="canonicalization", planner_params=towards) == "xpbd, 500, 50% towards the goal"
     assert planned("Jumpsuit", planner_params=towards) == "xpbd, 500, discs, 50% towards the goal"
+    assert planned("Trousers", planner_params={"goal_pick_probability": 1.0}) == \
+        "xpbd, 500, discs, 50% towards the goal (100% of them picking what lies most out of place)"
     assert planned("Shirt", task="canonicalization", planner_params={
         "canonicalization_models": "Shirt=xpbd:500:goals=1"}) == "xpbd, 500, 100% towards the goal"
     # Random's one candidate follows the global shares (its table is cleared)

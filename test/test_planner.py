@@ -236,6 +236,32 @@ def test_goal_pulls_head_straight_at_the_nearest_goal_as_far_as_the_longest_pull
     assert heading_home.mean() == pytest.approx(0.5, abs=0.1)
 
 
+def test_goal_picks_take_the_vertices_out_of_place_and_put_them_back():
+    from medor_core.types import InvalidDataError
+    from medor_planner.planner import sample_candidates
+
+    mesh = trousers_sheet()  # at its goal but for a quarter (x > 0.04) moved 0.1 m along y
+    away = mesh.positions[:, 0] > 0.04 + 1e-6
+    positions = mesh.positions.copy()
+    positions[away, 1] += 0.1
+    mesh = dataclasses.replace(mesh, positions=positions)
+    goal = canonical_goals(mesh)[0]
+    made = {}
+    for share in (0.0, 0.5, 1.0):
+        config = PlannerConfig(task="canonicalization", sampler=SamplerConfig(
+            num_candidates=400, include_noop=False, goal_probability=1.0, goal_pick_probability=share))
+        made[share] = sample_candidates(mesh, CAMERA, np.random.default_rng(4), config)
+    picked = made[1.0]
+    assert away[picked.pick_vertices].all(), "only the vertices out of place are picked (the rest lie at the goal)"
+    np.testing.assert_allclose(picked.picks, mesh.positions[picked.pick_vertices], atol=1e-6)
+    np.testing.assert_allclose(picked.places[:, :2], goal[picked.pick_vertices, :2], atol=1e-6)  # put straight back
+    assert away[made[0.0].pick_vertices].mean() < 0.8  # the corner picks alone: anywhere on the sheet
+    moved = made[0.5].pick_vertices != made[0.0].pick_vertices
+    assert moved.mean() == pytest.approx(0.5, abs=0.08)  # half of them (bar a few drawn onto their own vertex)
+    with pytest.raises(InvalidDataError, match="goal_pick_probability"):
+        SamplerConfig(goal_pick_probability=-0.1)
+
+
 def test_flattening_goal_pulls_head_for_the_flat_pose_fitted_where_the_cloth_lies():
     from medor_planner.planner import ModelChoice, flat_pose_goal, sample_candidates
 

@@ -315,13 +315,16 @@ def test_goal_probability_sets_the_samplers_pulls_towards_the_goal():
     values.update(task="flattening", flattening_models="Dress=xpbd:500:goals=0.25")
     planner = PlannerNode.loop_config(values).planner
     assert planner.sampler_for("Trousers").goal_probability == 0.5 and planner.sampler_for("Dress").goal_probability == 0.25
+    assert planner.sampler_for("Dress").goal_pick_probability == 0.0  # none: the pick strategy's picks
+    values.update(goal_pick_probability=1.0)
+    assert PlannerNode.loop_config(values).planner.sampler_for("Dress").goal_pick_probability == 1.0
 
 
 @pytest.mark.parametrize("overrides", [
     {},
     {"fold_probability": "0.5", "num_candidates": "40", "max_place_distance": "0.3", "include_noop": "false",
      "flattening_models": "Trousers=xpbd:500:area:folds=0.5, Shirt=mujoco:40", "canonicalization_models": '""',
-     "goal_probability": "0.25"},
+     "goal_probability": "0.25", "goal_pick_probability": "1.0"},
 ])
 def test_the_values_resolved_without_a_node_are_those_the_node_declares(ros_context, overrides):
     """medor-eval says what planner_node plans with from resolve_parameters: the same values, read

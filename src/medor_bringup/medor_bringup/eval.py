@@ -346,7 +346,8 @@ def planned_with(category: str, task: str, method: str, planner_params: dict, se
     """What planner_node started with the overrides ``planner_params`` (:func:`planner_config`) plans
     the category with: "MODEL, CANDIDATES", for flattening ", REWARD", ", P% outward" when its places
     are pulled outward, ", P% at folds" when its picks are at fold edges and ", P% towards the goal"
-    when its pulls head for the goal, e.g. "mujoco, 40, area";
+    when its pulls head for the goal (" (Q% of them picking what lies most out of place)" with goal
+    picks), e.g. "mujoco, 40, area";
     the results name it, since the shipped per-category table may choose (Random's one candidate
     follows the global shares, not the table's). The VCD-style flattening rows never say "towards the
     goal": their point-cloud mesh has no canonical coordinates to fit a flat pose to, so that share
@@ -360,11 +361,14 @@ def planned_with(category: str, task: str, method: str, planner_params: dict, se
         model = planner.model_for(category) or str(settings.dynamics_params.get("model", settings.model_for(category)))
     sampler = planner.sampler_for(category)
     reward = planner.reward_for(category)
+    towards = ""
+    if sampler.goal_probability > 0 and not (method == "vcd" and task == "flattening"):
+        towards = f", {sampler.goal_probability:.0%} towards the goal" + (
+            f" ({sampler.goal_pick_probability:.0%} of them picking what lies most out of place)"
+            if sampler.goal_pick_probability > 0 else "")
     return (f"{model}, {sampler.num_candidates}" + (f", {reward}" if task == "flattening" and method != "random" else "")
             + (f", {sampler.outward_probability:.0%} outward" if sampler.outward_probability > 0 else "")
-            + (f", {sampler.fold_probability:.0%} at folds" if sampler.fold_probability > 0 else "")
-            + (f", {sampler.goal_probability:.0%} towards the goal"
-               if sampler.goal_probability > 0 and not (method == "vcd" and task == "flattening") else ""))
+            + (f", {sampler.fold_probability:.0%} at folds" if sampler.fold_probability > 0 else "") + towards)
 
 
 def run_episode(watcher: Watcher, graph: Graph, episode: Episode, state, out: Path) -> EpisodeResult:

@@ -35,6 +35,7 @@ planner_node:
     fold_spread_deg: 45.0        # fold picks: heading within this of straight back over the layer
     goal_probability: 0.0        # share of pulls towards the picked vertex's place in the goal (canonicalization:
                                  # the nearest goal; flattening: the flat pose fitted to where the cloth lies)
+    goal_pick_probability: 0.0   # share of those pulls picking a vertex drawn by its distance from its goal place
     rollouts_service: /medor/predict_rollouts   # /sim/predict_rollouts: the simulator itself (a ceiling)
     method: medor                # carried by goals and /medor/decision
     in_process: false            # true: run the rollout engine here instead of calling dynamics_node

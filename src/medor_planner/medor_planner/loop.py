@@ -93,7 +93,8 @@ def loop_config_from_parameters(values: Mapping) -> LoopConfig:
                             outward_spread_deg=values["outward_spread_deg"],
                             fold_probability=values["fold_probability"],
                             fold_spread_deg=values["fold_spread_deg"],
-                            goal_probability=values["goal_probability"])
+                            goal_probability=values["goal_probability"],
+                            goal_pick_probability=values["goal_pick_probability"])
     table = f"{values['task']}_models"
     planner = PlannerConfig(task=values["task"], sampler=sampler, flattening_reward=values["flattening_reward"],
                             coverage_radius=values["coverage_radius"],

@@ -111,6 +111,9 @@ PARAMETERS = [
                   "vertex's place in the goal, as far as max_place_distance: for canonicalization the nearest goal, "
                   "for flattening the flat pose fitted to where the cloth lies (meshes with canonical coordinates; 0: none)",
                   low=0.0, high=1.0),
+    ParameterSpec("goal_pick_probability", SamplerConfig.goal_pick_probability, "share of those pulls picking, "
+                  "instead, a visible vertex drawn by its distance from its place in the goal, so the pull puts "
+                  "back what lies most wrong (0: none)", low=0.0, high=1.0),
     ParameterSpec("rollouts_service", PREDICT_ROLLOUTS_SERVICE,
                   "the dynamics service: /medor/predict_rollouts, or /sim/predict_rollouts (the simulator: a ceiling)"),
     ParameterSpec("method", "medor", "method name carried by goals and decisions (medor, oracle, vcd, ...)"),
@@ -199,6 +202,8 @@ class PlannerNode(Node):
                                   if values["fold_probability"] > 0 else "")
                                + (f", {values['goal_probability']:.0%} of the pulls towards the goal"
                                   if values["goal_probability"] > 0 else "")
+                               + (f", {values['goal_pick_probability']:.0%} of the goal pulls picking what lies "
+                                  "most out of place" if values["goal_pick_probability"] > 0 else "")
                                + (" (dry run)" if values["dry_run"] else ""))
 
     @staticmethod

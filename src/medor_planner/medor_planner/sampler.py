@@ -30,7 +30,11 @@ given a goal set: canonicalization's, or for flattening the flat pose laid where
 turns that share of the pulls towards where the picked vertex lies in the goal nearest the mesh (for
 canonicalization the one the reward's minimum would take now): the heading straight at it, the
 horizontal length the distance to it up to ``distance_range``'s upper end, the lift drawn as for
-the others (docs/planning.md "Pulls towards the goal").
+the others (docs/planning.md "Pulls towards the goal"). ``goal_pick_probability`` (0 by default)
+moves that share of those pulls' picks to the visible vertex farthest out of place: drawn with
+probability proportional to its horizontal distance from its place in that goal (a flap folded
+over, a leg lying across the other), so the pull puts back what lies most wrong
+(docs/planning.md "Picks out of place").
 """
 
 from __future__ import annotations
@@ -73,6 +77,9 @@ class SamplerConfig:
     # share of pulls towards the picked vertex's place in the nearest goal (sample_actions' goals); 0 = none
     # (and the same draws as before the option)
     goal_probability: float = 0.0
+    # share of those pulls picking a visible vertex drawn by its horizontal distance from its place in the goal
+    # (instead of pick_strategy's pick); 0 = none (and the same draws as before the option)
+    goal_pick_probability: float = 0.0
 
     def __post_init__(self) -> None:
         if self.pick_strategy not in PICK_STRATEGIES:
@@ -83,6 +90,8 @@ class SamplerConfig:
             raise InvalidDataError(f"fold_probability: {self.fold_probability} is not in [0, 1]")
         if not 0.0 <= self.goal_probability <= 1.0:
             raise InvalidDataError(f"goal_probability: {self.goal_probability} is not in [0, 1]")
+        if not 0.0 <= self.goal_pick_probability <= 1.0:
+            raise InvalidDataError(f"goal_pick_probability: {self.goal_pick_probability} is not in [0, 1]")
 
 
 @dataclass(frozen=True, eq=False)
@@ -180,12 +189,20 @@ def _turn_headings(offsets: np.ndarray, which: np.ndarray, headings: np.ndarray)
 
 
 def _pull_towards_goal(offsets: np.ndarray, picks: np.ndarray, pick_vertices: np.ndarray, positions: np.ndarray,
-                       goals: np.ndarray, rng: np.random.Generator, config: SamplerConfig) -> None:
+                       visible: np.ndarray, goals: np.ndarray, rng: np.random.Generator, config: SamplerConfig) -> None:
     """Turn ``goal_probability`` of ``offsets`` ((n, 3), in place; picks (n, 3) at pick_vertices (n,)) straight
     at their vertex's place in the goal of ``goals`` ((G, N, 3)) nearest ``positions`` ((N, 3)), the
-    horizontal length the distance to it up to ``distance_range``'s upper end, the lift kept."""
+    horizontal length the distance to it up to ``distance_range``'s upper end, the lift kept;
+    ``goal_pick_probability`` of them first move their pick (in place in ``picks`` and ``pick_vertices``)
+    to a vertex of ``visible`` ((V,) indices) drawn by its distance from its place in that goal."""
     towards = rng.random(len(offsets)) < config.goal_probability
     nearest = int(np.argmin(np.linalg.norm(goals - positions[None], axis=-1).mean(axis=-1)))
+    if config.goal_pick_probability > 0.0:
+        moved = np.flatnonzero(towards)[rng.random(int(towards.sum())) < config.goal_pick_probability]
+        out_of_place = np.linalg.norm(goals[nearest, visible, :2] - positions[visible, :2], axis=1)
+        weights = out_of_place / out_of_place.sum() if out_of_place.sum() > 0 else None  # all in place: uniform
+        pick_vertices[moved] = rng.choice(visible, size=len(moved), p=weights)
+        picks[moved] = positions[pick_vertices[moved]]
     to_goal = goals[nearest, pick_vertices[towards], :2] - picks[towards, :2]
     length = np.linalg.norm(to_goal, axis=1)
     offsets[towards, :2] = to_goal * (np.minimum(length, config.distance_range[1]) / length.clip(1e-9))[:, None]
@@ -220,7 +237,7 @@ def sample_actions(mesh: ClothMesh, camera: PinholeCamera, rng: np.random.Genera
     if folds is not None:
         _turn_headings(offsets, folds[0], folds[2])  # back over the layer
     if config.goal_probability > 0.0:
-        _pull_towards_goal(offsets, picks, nearest, positions, np.asarray(goals, np.float64), rng, config)
+        _pull_towards_goal(offsets, picks, nearest, positions, candidates, np.asarray(goals, np.float64), rng, config)
     places = picks + offsets
     places[:, :2] = np.clip(places[:, :2], -config.workspace_half_extent, config.workspace_half_extent)
     if config.include_noop:
