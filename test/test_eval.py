@@ -188,17 +188,16 @@ def test_the_results_name_what_planned_from_the_flags_or_the_shipped_table(tmp_p
 
     # the shipped tables (planner.yaml): Shirt flattens with mujoco, 40 and area, Trousers pulls half its
     # candidates towards its flat pose; the other categories with XPBD, 500 and discs; canonicalization
-    # with XPBD, 500, Trousers and Dress half towards the goal (docs/planning.md)
+    # with XPBD and 500 everywhere (the goal-pull entries did not hold: docs/planning.md)
     assert planned("Shirt") == "mujoco, 40, area" and planned("Shirt", method="medor") == "mujoco, 40, area"
     assert planned("Skirt") == "xpbd, 500, discs" and planned("Dress") == "xpbd, 500, discs"
     assert planned("Trousers") == "xpbd, 500, discs, 50% towards the goal"
     # the VCD-style point-cloud mesh has no flat pose to fit: its flattening draws that share as other pulls
     assert planned("Trousers", method="vcd") == "xpbd, 500, discs"
-    assert planned("Trousers", method="vcd", task="canonicalization") == "xpbd, 500, 50% towards the goal"
-    assert planned("Shirt", task="canonicalization") == "xpbd, 500"
-    # canonicalization: Trousers and Dress pull half their candidates towards the goal
-    assert planned("Trousers", task="canonicalization") == "xpbd, 500, 50% towards the goal"
-    assert planned("Dress", task="canonicalization") == "xpbd, 500, 50% towards the goal"
+    assert planned("Trousers", method="vcd", task="canonicalization", planner_params={"goal_probability": 0.5}) == \
+        "xpbd, 500, 50% towards the goal"
+    for category in ("Shirt", "Trousers", "Dress"):
+        assert planned(category, task="canonicalization") == "xpbd, 500"
     # a table given at run time replaces it
     table = {"flattening_models": "Dress=mujoco:40:area, Skirt=mujoco:40"}
     assert planned("Dress", planner_params=table) == "mujoco, 40, area"

@@ -19,11 +19,11 @@ planner_node:
     # pose fitted to where the cloth lies (goals=0.5, goal_probability): on 8 fresh test states 0.35
     # against 0.25 after 3, +0.10 [+0.01, +0.19] paired (docs/planning.md, "Pulls towards the goal")
     flattening_models: "Shirt=mujoco:40:area, Trousers=xpbd:500:goals=0.5"
-    # canonicalization: Trousers and Dress pull half their candidates straight towards the goal
-    # (goals=0.5, goal_probability): on 8 fresh test states each (Oracle) NI after 3 0.56 against 0.47
-    # (+0.08 [+0.02, +0.16] paired) and 0.62 against 0.53 (+0.09 [+0.04, +0.15]); Shirt +0.05 and
-    # Skirt +0.06 with intervals reaching below 0 (docs/planning.md, "Pulls towards the goal")
-    canonicalization_models: "Trousers=xpbd:500:goals=0.5, Dress=xpbd:500:goals=0.5"
+    # canonicalization: every category with XPBD, 500 and the paper's pulls. Pulls towards the goal
+    # (goals=0.5) were ahead on their first 8 fresh states for Trousers and Dress but did not hold on
+    # 12 more: Trousers -0.08 [-0.24, +0.07], Dress +0.05 [-0.00, +0.10] after 3 (docs/planning.md,
+    # "Replicating the goal pulls"); they stay offered (goal_probability, goals=P)
+    canonicalization_models: ""
     seed: 0
     include_noop: true           # the paper adds a no-op; the Random baseline does not
     noop_resamples: 0            # no-op predicted best: sample new candidates this many times first
