@@ -8,17 +8,17 @@ planner_node:
     coverage_radius: 0.01        # discs: m per vertex (paper)
     num_candidates: 500          # paper: 500 + a no-op (may change at run time)
     # per garment category its own dynamics model (dynamics_node's model or extra_models) and
-    # candidates, for one task, for flattening its reward, and its shares of outward pulls and fold
-    # picks: "CATEGORY=MODEL:CANDIDATES[:REWARD][:outward=P][:folds=P], ..."; other categories:
-    # dynamics_node's model, num_candidates, flattening_reward, outward_probability and
-    # fold_probability. Shirt: on 8 fresh test
+    # candidates, for one task, for flattening its reward, and its shares of outward pulls, fold
+    # picks and pulls towards the goal: "CATEGORY=MODEL:CANDIDATES[:REWARD][:outward=P][:folds=P][:goals=P], ...";
+    # other categories: dynamics_node's model, num_candidates, flattening_reward, outward_probability,
+    # fold_probability and goal_probability. Shirt: on 8 fresh test
     # states (Oracle) mujoco 0.53 against XPBD's 0.21 after 3 actions, +0.32 [+0.14, +0.51] paired;
     # from MEDOR's perceived meshes level, at 5-7x XPBD's rollout time (docs/planning.md, "Shirt
     # plans with mujoco"). Dress, Skirt: ahead after 2 actions but not after 3 ("Paired on fresh
-    # states"); Trousers, Jumpsuit: XPBD was ahead. Trousers pulls half its candidates towards its flat
-    # pose fitted to where the cloth lies (goals=0.5, goal_probability): on 8 fresh test states 0.35
-    # against 0.25 after 3, +0.10 [+0.01, +0.19] paired (docs/planning.md, "Pulls towards the goal")
-    flattening_models: "Shirt=mujoco:40:area, Trousers=xpbd:500:goals=0.5"
+    # states"); Trousers, Jumpsuit: XPBD was ahead. Trousers' pulls towards its flat pose (goals=0.5)
+    # were +0.10 [+0.01, +0.19] on 8 fresh states, then -0.05 [-0.15, +0.04] on 16 more
+    # (docs/planning.md, "Replicating the goal pulls")
+    flattening_models: "Shirt=mujoco:40:area"
     # canonicalization: every category with XPBD, 500 and the paper's pulls. Pulls towards the goal
     # (goals=0.5) were ahead on their first 8 fresh states for Trousers and Dress but did not hold on
     # 12 more: Trousers -0.08 [-0.24, +0.07], Dress +0.05 [-0.00, +0.10] after 3 (docs/planning.md,
