@@ -31,10 +31,10 @@ turns that share of the pulls towards where the picked vertex lies in the goal n
 canonicalization the one the reward's minimum would take now): the heading straight at it, the
 horizontal length the distance to it up to ``distance_range``'s upper end, the lift drawn as for
 the others (docs/planning.md "Pulls towards the goal"). ``goal_pick_probability`` (0 by default)
-moves that share of those pulls' picks to the visible vertex farthest out of place: drawn with
-probability proportional to its horizontal distance from its place in that goal (a flap folded
-over, a leg lying across the other), so the pull puts back what lies most wrong
-(docs/planning.md "Picks out of place").
+moves that share of those pulls' picks to a visible vertex drawn with probability proportional to
+its horizontal distance from its place in that goal (a flap folded over, a leg lying across the
+other), so the pull puts back what lies most wrong (offered, not adopted: docs/planning.md,
+"Picks out of place").
 """
 
 from __future__ import annotations
