@@ -59,9 +59,29 @@ def test_the_smoke_run_writes_results_the_table_plots_and_strips(smoke):
     assert (out / "ni_shirt.png").stat().st_size > 5000
 
 
+def saved_coverage_0(out) -> list[float]:
+    from medor_sim_bridge.episodes import load_test_states
+
+    return [s.coverage_0 for s in load_test_states(out / "test_states" / "shirt-flattening.npz")]
+
+
 def test_every_method_starts_from_the_same_c_0_and_c_max(smoke):
     rows = results(smoke[0])
     assert len({(r["c_0"], r["c_max"]) for r in rows}) == 1
+    assert rows[0]["c_0"] == pytest.approx(saved_coverage_0(smoke[0])[0], rel=1e-3)  # the saved state's
+
+
+def test_a_start_frame_of_another_state_is_refused_naming_the_state():
+    from types import SimpleNamespace
+
+    from medor_bringup.eval import check_start_coverage
+
+    state = SimpleNamespace(coverage_0=0.084148)
+    check_start_coverage(0.084148, state, 1)
+    check_start_coverage(None, state, 1)  # canonicalization: no C_0
+    check_start_coverage(0.05, SimpleNamespace(coverage_0=0.0), 1)  # a file that did not record it
+    with pytest.raises(RuntimeError, match="test state 1: the reset's frame covers 0.052149"):
+        check_start_coverage(0.052149, state, 1)  # test state 0's start, taken for state 1's (a resumed run)
 
 
 def test_random_and_oracle_rows_are_reproducible(smoke, tmp_path):
@@ -93,6 +113,7 @@ def test_a_killed_evaluation_resumes_without_losing_or_repeating_an_episode(smok
     assert "1 episodes to run (1 done before)" in run.stdout
     keys = [(r["method"], r["state"]) for r in results(out)]
     assert sorted(keys) == [("oracle", 0), ("random", 0)]
+    assert [r["c_0"] for r in results(out)] == pytest.approx(saved_coverage_0(out)[:1] * 2, rel=1e-3)
 
 
 def test_test_states_made_under_other_physics_are_refused_naming_the_file(smoke, tmp_path):

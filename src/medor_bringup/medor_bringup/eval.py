@@ -370,6 +370,14 @@ def planned_with(category: str, task: str, method: str, planner_params: dict, se
             + (f", {sampler.fold_probability:.0%} at folds" if sampler.fold_probability > 0 else "") + towards)
 
 
+def check_start_coverage(c_0: float | None, state, index: int) -> None:
+    """Raises RuntimeError when the coverage of an episode's first frame is not its saved test state's
+    (``state.coverage_0``; 0 in files that did not record it): the frame was of another state."""
+    if c_0 is not None and state.coverage_0 > 0 and not np.isclose(c_0, state.coverage_0, rtol=1e-3):
+        raise RuntimeError(f"test state {index}: the reset's frame covers {c_0:.6f} m^2, the saved state "
+                           f"{state.coverage_0:.6f} m^2: the frame is not of the state asked for")
+
+
 def run_episode(watcher: Watcher, graph: Graph, episode: Episode, state, out: Path) -> EpisodeResult:
     """One episode on a running graph; ``state``: the TestState (goals, C_max)."""
     from medor_msgs.srv import ResetEpisode
@@ -380,7 +388,12 @@ def run_episode(watcher: Watcher, graph: Graph, episode: Episode, state, out: Pa
     codecs = watcher.codecs
     settings = graph.settings
     begin = time.monotonic()
-    latest = max(watcher.full, default=-1)
+    # sim_node stamps its frames with the system clock and publishes one at start-up (before it serves
+    # resets) and one per reset or action: the reset's frame is the first stamped after this request.
+    # (The newest frame received so far is no bound: the latched start-up frame may arrive after it
+    # was looked at and be taken for the reset's, as it was in a resumed run whose first episode was
+    # not the start-up state: its C_0 was that state's.)
+    requested_ns = time.time_ns()
     request = ResetEpisode.Request(category=episode.category, task=episode.task, initial_state_mode="test_set",
                                    test_state_index=episode.state)
     answer = call_until_answered(watcher.executor, watcher.reset, lambda: request, settings.timeout_s, RESET_ATTEMPT_S,
@@ -389,9 +402,9 @@ def run_episode(watcher: Watcher, graph: Graph, episode: Episode, state, out: Pa
         raise RuntimeError("timed out waiting for the reset")
     if not answer.success:
         raise RuntimeError(f"reset to test state {episode.state} failed: {answer.message}")
-    watcher.wait(lambda: max(watcher.full, default=-1) > latest, "the reset frame", settings.timeout_s,
+    watcher.wait(lambda: max(watcher.full, default=-1) > requested_ns, "the reset frame", settings.timeout_s,
                  graph.processes())
-    reset_stamp = max(watcher.full)
+    reset_stamp = min(stamp for stamp in watcher.full if stamp > requested_ns)
     planned_on = watcher.perceived if graph.mesh_topic.startswith("/medor") else watcher.planning
     watcher.wait(lambda: reset_stamp in planned_on, f"the mesh of the reset frame on {graph.mesh_topic}",
                  settings.timeout_s, graph.processes())
@@ -406,6 +419,7 @@ def run_episode(watcher: Watcher, graph: Graph, episode: Episode, state, out: Pa
     c_0 = projected_area(first.positions, first.faces) if episode.task == "flattening" else None
     d_0 = canonical_distance(first.positions, state.goals) if episode.task == "canonicalization" else None
     c_max = float(state.coverage_max) if episode.task == "flattening" else None
+    check_start_coverage(c_0, state, episode.state)
     watcher.decisions.clear()
     graph.start_planner(seed=episode.state)
     metrics, nis, outcomes, timings, stamps = [], [], [], [], [reset_stamp]

@@ -129,8 +129,6 @@ class SimNode(Node):
             self, PickPlace, PICK_PLACE_ACTION, execute_callback=self.execute, goal_callback=self.on_goal,
             cancel_callback=self.on_cancel, callback_group=self.goal_group,
             goal_service_qos_profile=GOAL_SERVICE_QOS, cancel_service_qos_profile=GOAL_SERVICE_QOS)
-        self.create_service(ResetEpisode, RESET_SERVICE, self.on_reset,
-                            callback_group=MutuallyExclusiveCallbackGroup())
         self.simulated = SimulatedRollouts(config.world_config(), primitive)
         self.create_service(PredictRollouts, SIM_ROLLOUTS_SERVICE, self.on_simulated_rollouts,
                             callback_group=MutuallyExclusiveCallbackGroup())
@@ -146,6 +144,10 @@ class SimNode(Node):
         self.get_logger().info(f"first episode: {result.message}" if result.success else
                                f"first episode failed: {result.message}")
         self.publish_observation()
+        # served only from here on: a client's first reset is then sent after the start-up frame's stamp,
+        # so the first frame stamped after its request is the reset's (medor-eval's run_episode)
+        self.create_service(ResetEpisode, RESET_SERVICE, self.on_reset,
+                            callback_group=MutuallyExclusiveCallbackGroup())
         self.heartbeat = start_heartbeat(self, PICK_PLACE_HEARTBEAT_TOPIC, f"sim_node ({config.backend})")
 
     # -- publishing (worker thread) ------------------------------------------------------------
