@@ -22,7 +22,8 @@ planner_node:
     # canonicalization: every category with XPBD, 500 and the paper's pulls. Pulls towards the goal
     # (goals=0.5) were ahead on their first 8 fresh states for Trousers and Dress but did not hold on
     # 12 more: Trousers -0.08 [-0.24, +0.07], Dress +0.05 [-0.00, +0.10] after 3 (docs/planning.md,
-    # "Replicating the goal pulls"); they stay offered (goal_probability, goals=P)
+    # "Replicating the goal pulls"), Dress -0.03 [-0.14, +0.08] on 16 more ("Dress goal pulls on 16
+    # fresh states"); they stay offered (goal_probability, goals=P)
     canonicalization_models: ""
     seed: 0
     include_noop: true           # the paper adds a no-op; the Random baseline does not
