@@ -31,7 +31,8 @@ that need a perception model the category lacks are reported as missing. Outputs
 Without ``--model``, ``--candidates`` and ``--category-*`` the planner runs its shipped
 per-category tables (planner.yaml's ``flattening_models``: shipped ``Shirt=mujoco:40:area``,
 XPBD with 500 and ``discs`` for the other categories; for canonicalization XPBD with 500 for every
-category; docs/planning.md; a ``--planner-param flattening_models:=...`` replaces it; the Seconds table's "planned with" names what each row ran). ``--model`` and
+category; docs/planning.md; a ``--planner-param flattening_models:=...`` replaces it; the Seconds
+table's "planned with" names what each row ran). ``--model`` and
 ``--candidates`` instead hold for every category unless ``--category-model CATEGORY=MODEL`` and ``--category-candidates
 CATEGORY=N`` give one its own (each (category, task, method) has a graph of its own, so a
 category's dynamics_node runs its model). Random and the Ceiling take no per-category choice.
