@@ -113,6 +113,8 @@ def test_a_missing_checkpoint_fails_at_start_up_naming_the_file(tmp_path):
     ("model:=lstm", "parameter 'model' = 'lstm' (from -p model:=lstm): not one of ('xpbd', 'gnn', 'mujoco')"),
     ("chunk_size:=0", "parameter 'chunk_size' (from -p chunk_size:=0): outside [1, 4096]"),
     ("torch_threads:=two", "parameter 'torch_threads' (from -p torch_threads:=two): expected an integer"),
+    ("mujoco_bending_rigidity:=0.01", "parameter 'mujoco_bending_rigidity' (from -p mujoco_bending_rigidity:=0.01): "
+                                      "outside [0.0, 0.001]"),
 ])
 def test_a_bad_parameter_fails_at_start_up_naming_it_its_value_and_source(override, words):
     result = subprocess.run(node_command() + ["-p", override], capture_output=True, text=True, timeout=60)

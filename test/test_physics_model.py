@@ -8,7 +8,7 @@ import pytest
 from medor_core.cloth_physics import MujocoParams
 from medor_core.topology import edge_lengths, unique_edges
 from medor_core.types import ClothMesh, InvalidDataError, RolloutRequest
-from medor_dynamics.physics_model import MODEL_TIMESTEP_S, ClothBody, MujocoDynamics, PhysicsModelConfig
+from medor_dynamics.physics_model import MODEL_TIMESTEP_S, ClothBody, MujocoDynamics, PhysicsModelConfig, model_params
 from medor_dynamics.predictor import RolloutPredictor, make_model
 from test_xpbd import flat_sheet
 
@@ -151,3 +151,26 @@ def test_workers_simulate_the_same_candidates_as_one_and_stop_early(model):
         threaded.close()
     with pytest.raises(ValueError, match="workers"):
         PhysicsModelConfig(workers=0)
+
+
+def test_the_model_runs_the_linear_bending_it_is_given_and_refuses_a_mesh_beyond_its_stable_range():
+    """dynamics_node's ``mujoco_bending_rigidity`` (set as sim_node's ``bending_rigidity``): the same
+    pull under a denim-like rigidity ends elsewhere than under none, sane; one beyond the explicit
+    step's stable range on the request's mesh is refused, naming the parameter, before any candidate."""
+    sheet = flat_sheet(6, 0.1)
+    corner = sheet.positions[0].astype(np.float64)
+    request = RolloutRequest(mesh=sheet, picks=corner[None], places=(corner + [0.0, -0.06, 0.04])[None])
+    finals = {}
+    for rigidity in (0.0, 5e-5):
+        dynamics = MujocoDynamics(PhysicsModelConfig(params=model_params(0.0, rigidity)))
+        assert dynamics.world.params.bending_rigidity == rigidity and dynamics.world.params.timestep == MODEL_TIMESTEP_S
+        finals[rigidity] = dynamics.predict_request(request).final_positions[0]
+        assert dynamics.last_counts.simulated == 1
+        dynamics.close()
+    edges = unique_edges(sheet.faces)
+    assert (edge_lengths(finals[5e-5], edges) / edge_lengths(sheet.positions, edges)).max() < 1.3
+    assert np.abs(finals[5e-5] - finals[0.0]).max() > 1e-3, "the linear bending changed nothing"
+    stiff = MujocoDynamics(PhysicsModelConfig(params=model_params(0.0, 1e-3)))
+    with pytest.raises(InvalidDataError, match="bending_rigidity: 0.001 N m is beyond the explicit step's stable range"):
+        stiff.predict_request(request)
+    stiff.close()

@@ -280,6 +280,9 @@ class Graph:
         if method != "ceiling":
             self.nodes.append(start_node("dynamics_node", {"model": settings.model_for(category),
                                                            "checkpoint": settings.checkpoint or '""',
+                                                           # the mujoco model runs sim_node's cloth
+                                                           "mujoco_bending_stiffness": settings.bending_stiffness,
+                                                           "mujoco_bending_rigidity": settings.bending_rigidity,
                                                            **settings.dynamics_params}, log_dir))
         if method in ("vcd", "medor_noft", "medor"):
             params = {"category": category, **settings.perception_params}

@@ -170,7 +170,10 @@ def main(argv: list[str] | None = None) -> int:
                                 "settle_steps": args.settle_steps, "state_file": log_dir / "sim_state.npz",
                                 **sim_params}, log_dir),
         start_node("dynamics_node", {**({"model": args.model} if args.model else {}),
-                                     "checkpoint": args.checkpoint or '""', **dynamics_params}, log_dir),
+                                     "checkpoint": args.checkpoint or '""',
+                                     # the mujoco model runs sim_node's cloth
+                                     **{f"mujoco_{name}": value for name, value in physics.items()},
+                                     **dynamics_params}, log_dir),
     ]
     if perception:
         nodes.append(start_node("perception_node", {"category": args.category, **perception_params}, log_dir))

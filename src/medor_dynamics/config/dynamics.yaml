@@ -10,6 +10,8 @@ dynamics_node:
                          # name of share/medor_dynamics/config); "": XpbdParams defaults
     mujoco_max_candidates: 128  # model mujoco: larger requests are refused (0.3-1 s a candidate)
     mujoco_workers: 1    # model mujoco: threads simulating candidates side by side, one core each
+    mujoco_bending_stiffness: 1.0  # model mujoco: its cloth's bending springs, N/m, and linear bending, N m:
+    mujoco_bending_rigidity: 0.0   # set as sim_node's (medor-eval and medor-graph pass sim_node's own)
     device: cpu          # cpu | cuda
     dtype: float32       # float32 | bfloat16 | float64
     chunk_size: 512

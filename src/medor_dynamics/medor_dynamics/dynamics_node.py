@@ -7,7 +7,10 @@ crumpled garments where XPBD and the GNN do not, docs/planning.md) or ``gnn`` wi
 model.pt of medor-train-dynamics; ``compile: true`` runs it through torch.compile, compiled before
 the service starts). ``extra_models`` (e.g. ``mujoco``) are loaded too and answer the requests that
 name one (PredictRollouts' ``model``; planner_node's ``flattening_models`` asks for them per garment
-category); a request naming a model not served is refused. Requests are rolled out one at a time by
+category); a request naming a model not served is refused. The ``mujoco`` model's cloth bends as
+``mujoco_bending_stiffness`` and ``mujoco_bending_rigidity`` say, set as sim_node's
+``bending_stiffness`` and ``bending_rigidity`` (medor-eval and medor-graph pass sim_node's own); a mesh
+beyond linear bending's stable range is refused as malformed. Requests are rolled out one at a time by
 the node's worker thread, never in the service callback, which only hands the request over and
 awaits the answer. A request beyond the limits (``max_actions``, ``max_vertices``,
 ``max_vertex_rollouts`` = K x N, ``max_steps``) or malformed (wrong array sizes, non-finite values,
@@ -31,6 +34,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 
 from medor_core import codecs
+from medor_core.cloth_physics import MujocoParams
 from medor_core.heartbeat import start_heartbeat
 from medor_core.node_main import run_node
 from medor_core.parameters import ParameterError, ParameterSpec, declare_parameters, refuse_unappliable_changes
@@ -45,7 +49,7 @@ from medor_dynamics.predictor import (
     make_model,
     parse_model_names,
 )
-from medor_dynamics.physics_model import PhysicsModelConfig
+from medor_dynamics.physics_model import PhysicsModelConfig, model_params
 from medor_dynamics.rollout import DEFAULT_PULL_STEPS, DEFAULT_SETTLE_STEPS, RolloutConfig
 
 _LIMITS = PredictorLimits()
@@ -61,6 +65,11 @@ PARAMETERS = [
                   "pick-and-place, 0.3-1 s, per candidate)", low=1, high=4096),
     ParameterSpec("mujoco_workers", 1, "model mujoco: threads simulating candidates side by side, one core "
                   "each (the result does not depend on it)", low=1, high=256),
+    ParameterSpec("mujoco_bending_stiffness", MujocoParams.bending_stiffness, "model mujoco: its bending springs, "
+                  "N/m (set as sim_node's bending_stiffness; 0 = none)", low=0.0, high=30.0),
+    ParameterSpec("mujoco_bending_rigidity", MujocoParams.bending_rigidity, "model mujoco: its linear bending, N m "
+                  "(set as sim_node's bending_rigidity; 0 = off; a mesh beyond its stable range is refused)",
+                  low=0.0, high=1e-3),
     ParameterSpec("device", "cpu", "torch device", choices=("cpu", "cuda")),
     ParameterSpec("dtype", "float32", "rollout dtype", choices=("float32", "bfloat16", "float64")),
     ParameterSpec("chunk_size", 512, "candidates rolled out together", low=1, high=4096),
@@ -94,7 +103,8 @@ class DynamicsNode(Node):
         if values["compile"] and "gnn" not in (values["model"], *extra_models):
             raise ParameterError(f"parameter compile: only model 'gnn' is compiled; use compile false with "
                                  f"{values['model']!r}")
-        physics = PhysicsModelConfig(max_candidates=values["mujoco_max_candidates"], workers=values["mujoco_workers"])
+        physics = PhysicsModelConfig(params=model_params(values["mujoco_bending_stiffness"], values["mujoco_bending_rigidity"]),
+                                     max_candidates=values["mujoco_max_candidates"], workers=values["mujoco_workers"])
         load = lambda name: make_model(name, values["checkpoint"], values["device"],  # noqa: E731
                                        values["compile"] and name == "gnn", values["xpbd_params_file"], physics)
         config = RolloutConfig(pull_steps=values["pull_steps"], settle_steps=values["settle_steps"],
@@ -114,7 +124,10 @@ class DynamicsNode(Node):
         self.heartbeat = start_heartbeat(self, DYNAMICS_HEARTBEAT_TOPIC, f"dynamics_node ({served})")
         self.get_logger().info(f"serving {PREDICT_ROLLOUTS_SERVICE} with model {values['model']}"
                                + (f" (and {', '.join(extra_models)} on request)" if extra_models else "")
-                               + f" on {values['device']}")
+                               + f" on {values['device']}"
+                               + (f"; mujoco's cloth: bending springs {physics.params.bending_stiffness:g} N/m, linear "
+                                  f"bending {physics.params.bending_rigidity:g} N m"
+                                  if "mujoco" in (values["model"], *extra_models) else ""))
 
     async def on_request(self, request, response):
         try:

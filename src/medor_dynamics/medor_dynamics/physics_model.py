@@ -90,14 +90,24 @@ class ClothBody:
         return cls(rest_positions=rest, faces=faces.reshape(-1, 3), layer=layer, vertices=used)
 
 
+def model_params(bending_stiffness: float = MujocoParams.bending_stiffness,
+                 bending_rigidity: float = MujocoParams.bending_rigidity) -> MujocoParams:
+    """The model's physics with the simulator's bending of that name (springs in N/m, linear bending
+    in N m), so the model runs the cloth sim_node runs; the rest the simulator's defaults but the
+    timestep (``MODEL_TIMESTEP_S``)."""
+    return MujocoParams(timestep=MODEL_TIMESTEP_S, bending_stiffness=float(bending_stiffness),
+                        bending_rigidity=float(bending_rigidity))
+
+
 @dataclass(frozen=True)
 class PhysicsModelConfig:
-    """params: the cloth physics (the simulator's defaults but the timestep, ``MODEL_TIMESTEP_S``);
+    """params: the cloth physics (the simulator's defaults but the timestep, ``MODEL_TIMESTEP_S``;
+    ``model_params`` sets its bending as sim_node's ``bending_stiffness`` and ``bending_rigidity``);
     primitive: the pick-and-place (the executor's); edge_rest: ``start`` (stretch at rest in the
     start pose) or ``rest`` (in the rest pose); max_candidates: larger requests are refused (each
     candidate is a simulation); workers: threads simulating candidates side by side (one core each)."""
 
-    params: MujocoParams = field(default_factory=lambda: MujocoParams(timestep=MODEL_TIMESTEP_S))
+    params: MujocoParams = field(default_factory=model_params)
     primitive: PrimitiveParams = field(default_factory=PrimitiveParams)
     edge_rest: str = "start"
     seam_tolerance: float = SEAM_TOLERANCE_M
@@ -154,6 +164,10 @@ class MujocoDynamics:
         self.check(request)
         mesh = request.mesh
         body = ClothBody.from_mesh(mesh, self.config.seam_tolerance)
+        try:  # linear bending's stable range depends on the mesh (its rest pose's edge lengths)
+            self.world.check_physics(body)
+        except ValueError as error:
+            raise InvalidDataError(f"mesh: the mujoco model cannot run it: {error}") from None
         start = mesh.positions.astype(np.float64)[body.vertices]
         final = np.repeat(mesh.positions[None], request.num_actions, axis=0)  # a vertex in no face stays put
         picks, places = request.picks.astype(np.float64), request.places.astype(np.float64)
