@@ -37,6 +37,13 @@ XPBD_SMALL_TRIALS ?= 20
 # the seed-0 collection both the calibration and the GNN train on (resumed where present)
 XPBD_COLLECT = $(VENV)/bin/medor-collect --out $(XPBD_DATA) --categories $(XPBD_CATEGORIES) --trajectories $(XPBD_TRAJECTORIES) --length 5 --workers 2 --seed 0
 
+# Trousers under denim-like linear bending (c = 3 cm; docs/planning.md, sixteenth session): 30
+# trajectories of seed 9 (garments 9 000 000 + i; 48 min with 2 workers), then the Trousers refit
+# (20 trials, 18 min) on top of a copy of the shipped file, whose other categories it keeps.
+DENIM_RIGIDITY := 5.3e-5
+DENIM_DATA := data/collect-denim-s9
+DENIM_XPBD := src/medor_dynamics/config/xpbd_calibrated_denim.yaml
+
 # The ranking experiment of docs/planning.md: XPBD's parameters searched for the ranking of the
 # planner's own candidates rather than for vertex error (bench/fit_xpbd_ranking.py). 6 tuning states
 # of training garments (seed 5: garments 500 000 + i, never evaluated on; state 6 of seed 5 finds no
@@ -68,7 +75,7 @@ PERCEPTION_EVAL_DATA := data/perception-eval/$(CATEGORY_LOWER)
 PERCEPTION_RUN := runs/perception/$(CATEGORY_LOWER)
 PERCEPTION_MODELS := src/medor_perception/models
 
-.PHONY: setup demo sim-demo test lock clean dynamics-model perception-model xpbd-calibration xpbd-ranking
+.PHONY: setup demo sim-demo test lock clean dynamics-model perception-model xpbd-calibration xpbd-calibration-denim xpbd-ranking
 setup: $(STAMPS)/packages
 
 $(STAMPS)/venv: tools/check_prereqs.sh
@@ -112,6 +119,11 @@ xpbd-calibration: setup
 	$(XPBD_COLLECT)
 	$(VENV)/bin/medor-calibrate-xpbd --data $(XPBD_DATA) --categories Shirt Trousers --trials $(XPBD_TRIALS) --train-actions 60 --out src/medor_dynamics/config/xpbd_calibrated.yaml
 	$(VENV)/bin/medor-calibrate-xpbd --data $(XPBD_DATA) --categories Dress Skirt Jumpsuit --validation-fraction 0.2 --trials $(XPBD_SMALL_TRIALS) --train-actions 60 --update --out src/medor_dynamics/config/xpbd_calibrated.yaml
+
+xpbd-calibration-denim: setup
+	$(VENV)/bin/medor-collect --out $(DENIM_DATA) --categories Trousers --trajectories 30 --length 5 --workers 2 --seed 9 --bending-stiffness 0 --bending-rigidity $(DENIM_RIGIDITY)
+	cp src/medor_dynamics/config/xpbd_calibrated.yaml $(DENIM_XPBD)
+	$(VENV)/bin/medor-calibrate-xpbd --data $(DENIM_DATA) --categories Trousers --trials 20 --train-actions 60 --update --out $(DENIM_XPBD)
 
 xpbd-ranking: $(XPBD_RANKING_DIR)/shirt-outcomes.npz
 	$(PY) bench/fit_xpbd_ranking.py --outcomes $< --trials $(XPBD_RANKING_TRIALS) --out $(XPBD_RANKING_DIR)/xpbd_ranking.yaml

@@ -78,6 +78,16 @@ def test_the_shipped_calibration_loads_and_names_its_categories():
     assert set(table) == {"Shirt", "Trousers", "Dress", "Skirt", "Jumpsuit"}
 
 
+def test_the_denim_calibration_refits_trousers_only_and_keeps_the_shipped_others():
+    """xpbd_calibrated_denim.yaml (make xpbd-calibration-denim): Trousers fitted to motion under
+    denim-like linear bending, the other categories as the shipped file's."""
+    shipped = load_calibration(resolve_xpbd_params_file(XPBD_CALIBRATION))
+    denim = load_calibration(resolve_xpbd_params_file("xpbd_calibrated_denim.yaml"))
+    assert set(denim) == set(shipped)
+    assert all(denim[category] == shipped[category] for category in shipped if category != "Trousers")
+    assert denim["Trousers"] != shipped["Trousers"]
+
+
 def test_the_predictor_uses_a_category_s_fitted_parameters_and_the_defaults_for_others(calibration):
     fitted = load_calibration(calibration)["Trousers"]
     model = make_model("xpbd", xpbd_params_file=str(calibration))

@@ -11,7 +11,8 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),
-        ("share/" + PACKAGE + "/config", ["config/dynamics.yaml", "config/xpbd_calibrated.yaml"]),
+        ("share/" + PACKAGE + "/config", ["config/dynamics.yaml", "config/xpbd_calibrated.yaml",
+                                          "config/xpbd_calibrated_denim.yaml"]),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
