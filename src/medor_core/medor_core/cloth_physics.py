@@ -409,7 +409,7 @@ class MujocoClothWorld(ClothWorld):
         super().__init__(limits)
         self.params = params
         self._model = self._data = None
-        self._checked_quadratic = None
+        self._checked_quadratic, self._checked_garment = None, None
 
     @property
     def bending_stiffness(self) -> float:
@@ -482,7 +482,9 @@ class MujocoClothWorld(ClothWorld):
         test; the ratio grows as the mesh's edge length^-4)."""
         from scipy.sparse.linalg import eigsh
 
-        self._checked_quadratic = None
+        if self._checked_quadratic is not None and garment is self._checked_garment:
+            return  # the garment checked last (the mujoco model loads one per candidate): its stiffness is kept
+        self._checked_quadratic, self._checked_garment = None, None
         if self.params.bending_rigidity <= 0.0:
             return
         stiffness = self.params.bending_rigidity * quadratic_bending(garment.rest_positions, same_layer_hinges(garment))
@@ -494,7 +496,7 @@ class MujocoClothWorld(ClothWorld):
             raise ValueError(f"bending_rigidity: {self.params.bending_rigidity:g} N m is beyond the explicit step's "
                              f"stable range on this mesh ({ratio:.1f} > {MAX_EXPLICIT_BENDING:g}; at most {limit:.3g} N m "
                              f"at timestep {self.timestep:g} s): lower it, the timestep or the mesh resolution")
-        self._checked_quadratic = stiffness
+        self._checked_quadratic, self._checked_garment = stiffness, garment
 
     def set_positions(self, positions: np.ndarray) -> None:
         import mujoco
