@@ -96,3 +96,14 @@ def test_the_command_fails_clearly(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["--a", str(run), str(run), "--b", str(run)])
     assert "give them in pairs" in capsys.readouterr().err
+
+
+def test_pairing_by_index_takes_states_of_other_starts_and_says_so(tmp_path, capsys):
+    springs = _write_run(tmp_path / "springs", [_row("oracle", s, (0.2, 0.3)) for s in range(2)])
+    denim = _write_run(tmp_path / "denim", [_row("oracle", s, (0.4, 0.5), c_0=0.04, c_max=0.075) for s in range(2)])
+    assert main(["--a", str(denim), "--b", str(springs)]) == 2  # other starts: refused without the flag
+    assert "start from different test states" in capsys.readouterr().err
+    assert main(["--a", str(denim), "--b", str(springs), "--pair-by-index"]) == 0
+    printed = capsys.readouterr().out
+    assert "States paired by index alone" in printed
+    assert "| Skirt | flattening | 2 | 2 | 0.50 | 0.30 | +0.20 [+0.20, +0.20] |" in printed

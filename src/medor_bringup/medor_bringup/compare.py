@@ -19,6 +19,12 @@ Outputs: that table as Markdown on stdout; with ``--out`` also ``<out>/compare.m
 every paired state's NI after each action, named by run and state) and a plot per category and task
 of every state's NI after the last action, A against B (``<out>/compare_<category>_<task>.png``).
 
+``--pair-by-index`` pairs states by index alone, for set-ups whose test states differ by design: two
+simulator physics, whose states are made from the same garments and seeds but settle differently.
+The starts are then not checked, and the table says the pairing is by index; each state's NI is
+normalised by its own start, so the pairs still compare like with like, less tightly than on one
+state.
+
     medor-compare --a runs/s23-shipped runs/s25-shipped --b runs/s23-xpbd runs/s25-xpbd \\
         --labels shipped xpbd --out runs/compare-skirt
 """
@@ -86,11 +92,12 @@ def _same_start(one: tuple, two: tuple) -> bool:
 
 
 def pair_rows(rows_a: list[dict], rows_b: list[dict], method_a: str, method_b: str, run_a: str = "A",
-              run_b: str = "B", actions: int | None = None) -> list[PairedState]:
+              run_b: str = "B", actions: int | None = None, same_start: bool = True) -> list[PairedState]:
     """The states both runs planned (``method_a`` in ``rows_a``, ``method_b`` in ``rows_b``), in A's order.
 
     Raises ValueError naming the state when a state index of both runs has a different start (the
-    runs were made on different test states), and when the two runs share no state."""
+    runs were made on different test states) unless ``same_start`` is False (pairing by index alone,
+    ``--pair-by-index``), and when the two runs share no state."""
     by_key_b = {(r["category"], r["task"], r["state"]): r for r in rows_b if r["method"] == method_b}
     pairs = []
     for row in sorted((r for r in rows_a if r["method"] == method_a),
@@ -99,7 +106,7 @@ def pair_rows(rows_a: list[dict], rows_b: list[dict], method_a: str, method_b: s
         other = by_key_b.get(key)
         if other is None:
             continue
-        if not _same_start(_start(row), _start(other)):
+        if same_start and not _same_start(_start(row), _start(other)):
             raise ValueError(f"{row['category']} {row['task']} state {row['state']}: {run_a} and {run_b} start "
                              f"from different test states (C_0, C_max, D_0 {_start(row)} against {_start(other)}); "
                              f"copy one run's test_states/ into the other's before running it")
@@ -165,10 +172,13 @@ def _with_interval(value: float, low: float, high: float) -> str:
     return f"{value:+.2f} [{low:+.2f}, {high:+.2f}]"
 
 
-def comparison_markdown(comparisons: list[Comparison], label_a: str, label_b: str) -> str:
-    """The comparison table: one row per (category, task, number of actions)."""
+def comparison_markdown(comparisons: list[Comparison], label_a: str, label_b: str, by_index: bool = False) -> str:
+    """The comparison table: one row per (category, task, number of actions). ``by_index``: the states
+    were paired by index alone (``--pair-by-index``), which the heading says."""
+    pairing = (" States paired by index alone: A and B started from different test states (same seeds and "
+               "indices)." if by_index else "")
     lines = [f"A = {label_a}, B = {label_b}: mean NI over the paired states after each number of actions; "
-             "[95% bootstrap interval of the mean difference over states].", "",
+             f"[95% bootstrap interval of the mean difference over states].{pairing}", "",
              f"| category | task | states | actions | A ({label_a}) | B ({label_b}) | A - B [95%] | "
              "capped at 1 [95%] | states won A / B | Wilcoxon p |",
              "|---|---|---|---|---|---|---|---|---|---|"]
@@ -231,6 +241,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--actions", type=int, default=None, help="compare after this many (default: all both ran)")
     parser.add_argument("--resamples", type=int, default=9999, help="bootstrap resamples")
     parser.add_argument("--out", type=Path, default=None, help="folder for compare.md and the plots")
+    parser.add_argument("--pair-by-index", action="store_true",
+                        help="pair states by index without checking that their starts agree (test states made "
+                             "from the same seeds under other physics)")
     args = parser.parse_args(argv)
     method_b = args.method_b or args.method_a
     if len(args.a) != len(args.b):
@@ -244,7 +257,8 @@ def main(argv: list[str] | None = None) -> int:
                 if not results.is_file():
                     raise ValueError(f"{results}: no such file (not a medor-eval output folder)")
                 rows.append(ResultsStore(results).read())
-            pairs += pair_rows(rows[0], rows[1], args.method_a, method_b, str(run_a), str(run_b), args.actions)
+            pairs += pair_rows(rows[0], rows[1], args.method_a, method_b, str(run_a), str(run_b), args.actions,
+                               same_start=not args.pair_by_index)
     except ValueError as error:
         print(f"medor-compare: {error}", file=sys.stderr)
         return 2
@@ -255,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     label_a, label_b = args.labels
     comparisons = compare(pairs, args.resamples)
-    text = comparison_markdown(comparisons, label_a, label_b)
+    text = comparison_markdown(comparisons, label_a, label_b, by_index=args.pair_by_index)
     print(text, end="")
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
