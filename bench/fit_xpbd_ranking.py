@@ -90,19 +90,28 @@ def load_outcomes(path: str) -> list[CandidateSet]:
         raise SystemExit(f"--outcomes {path}: not a probe_actions.py --save-outcomes file ({error})") from None
 
 
-def score_model(model, sets: list[CandidateSet]) -> dict[str, tuple[float, float]]:
-    """Per flattening reward, (mean Spearman rho, mean NI of the candidate the reward of the
-    prediction picks) over ``sets``; ``model``: a dynamics_node model (``predictor.make_model``)."""
+def predicted_rewards(model, sets: list[CandidateSet]) -> list[dict[str, np.ndarray]]:
+    """Per set of ``sets``, per flattening reward, the (K,) reward of ``model``'s predicted outcome of
+    every candidate; ``model``: a dynamics_node model (``predictor.make_model``)."""
     predictor = RolloutPredictor(model)
-    rhos: dict[str, list[float]] = {name: [] for name in FLATTENING_REWARDS}
-    picked: dict[str, list[float]] = {name: [] for name in FLATTENING_REWARDS}
+    rewards = []
     for candidates in sets:
         final = predictor(RolloutRequest(mesh=candidates.mesh, picks=candidates.picks, places=candidates.places,
                                          pick_vertices=candidates.pick_vertices)).final_positions
+        rewards.append({name: score(final, "flattening", candidates.mesh, PlannerConfig(flattening_reward=name))
+                        for name in FLATTENING_REWARDS})
+    return rewards
+
+
+def score_model(model, sets: list[CandidateSet]) -> dict[str, tuple[float, float]]:
+    """Per flattening reward, (mean Spearman rho, mean NI of the candidate the reward of the
+    prediction picks) over ``sets``; ``model``: a dynamics_node model (``predictor.make_model``)."""
+    rhos: dict[str, list[float]] = {name: [] for name in FLATTENING_REWARDS}
+    picked: dict[str, list[float]] = {name: [] for name in FLATTENING_REWARDS}
+    for candidates, predicted in zip(sets, predicted_rewards(model, sets)):
         for name in FLATTENING_REWARDS:
-            predicted = score(final, "flattening", candidates.mesh, PlannerConfig(flattening_reward=name))
-            rhos[name].append(spearmanr(predicted, candidates.ni).statistic)
-            picked[name].append(candidates.ni[int(np.argmax(predicted))])
+            rhos[name].append(spearmanr(predicted[name], candidates.ni).statistic)
+            picked[name].append(candidates.ni[int(np.argmax(predicted[name]))])
     return {name: (float(np.mean(rhos[name])), float(np.mean(picked[name]))) for name in FLATTENING_REWARDS}
 
 

@@ -250,6 +250,8 @@ def test_the_results_name_what_planned_from_the_flags_or_the_shipped_table(tmp_p
     assert planned("Dress", planner_params={"flattening_models": "Dress=xpbd:500:folds=0.5"}) == \
         "xpbd, 500, discs, 50% at folds"
     assert planned("Jumpsuit", planner_params={"fold_probability": 1.0}) == "xpbd, 500, discs, 100% at folds"
+    assert planned("Trousers", planner_params={"flattening_models": "Trousers=xpbd:500:rerank=mujoco/10"}) == \
+        "xpbd, 500, discs, its best 10 again with mujoco"
     # pulls towards the goal (for flattening the flat pose fitted to the cloth)
     towards = {"goal_probability": 0.5}
     assert planned("Trousers", task="canonicalization", planner_params=towards) == "xpbd, 500, 50% towards the goal"

@@ -425,6 +425,56 @@ def test_model_choices_parse_per_category_and_a_bad_entry_names_the_field_and_en
         with pytest.raises(ValueError, match="flattening_models") as error:
             parse_model_choices(text, "flattening_models")
         assert says in str(error.value), (text, str(error.value))
+    # a cascade: the entry's model over every candidate, a second model over its best K
+    assert parse_model_choices("Trousers=xpbd:500:discs:rerank=mujoco/10", "flattening_models") == {
+        "Trousers": ModelChoice("xpbd", 500, "discs", rerank_model="mujoco", rerank_top=10)}
+    assert parse_model_choices("Dress=xpbd:500:rerank=mujoco/5", "canonicalization_models", rewards=False) == {
+        "Dress": ModelChoice("xpbd", 500, rerank_model="mujoco", rerank_top=5)}
+    for text, says in [("Trousers=xpbd:500:rerank=physx/10", "rerank model 'physx' is not one of"),
+                       ("Trousers=xpbd:500:rerank=mujoco/0", "rerank's K '0' is not a number in [1, 500]"),
+                       ("Trousers=xpbd:20:rerank=mujoco/40", "rerank's K '40' is not a number in [1, 20]"),
+                       ("Trousers=xpbd:500:rerank=mujoco", "rerank's K '' is not a number")]:
+        with pytest.raises(ValueError, match="flattening_models") as error:
+            parse_model_choices(text, "flattening_models")
+        assert says in str(error.value), (text, str(error.value))
+
+
+def test_a_cascade_rolls_out_the_first_models_best_again_and_the_second_chooses():
+    from medor_planner.planner import ModelChoice, plan, shortlist
+    from medor_planner.sampler import Candidates
+
+    picks = np.arange(15, dtype=float).reshape(5, 3)
+    candidates = Candidates(picks=picks, places=picks + 1, pick_vertices=np.arange(5), has_noop=True)
+    finalists = shortlist(candidates, np.array([0.2, 0.9, 0.1, 0.5, 1.0]), 3)  # the no-op (last) rated best
+    np.testing.assert_array_equal(finalists.pick_vertices, [1, 3, 0])  # best first, without the no-op
+    np.testing.assert_array_equal(finalists.places, picks[[1, 3, 0]] + 1)
+    assert not finalists.has_noop
+
+    mesh = flat_sheet(5, 0.1)
+    asked = []
+
+    def predict(request):
+        """xpbd rates candidate 2 best and 5 second; mujoco, given those two, the second of them best.
+        Every other candidate crumples the mesh into a point; the runner-up shrinks it to 0.3 its size."""
+        asked.append(request)
+        finals = np.repeat(mesh.positions.mean(axis=0, keepdims=True)[None], request.num_actions, axis=0)
+        finals = np.broadcast_to(finals, (request.num_actions,) + mesh.positions.shape).copy()
+        best, runner_up = (2, 5) if request.model == "xpbd" else (1, 0)
+        finals[best], finals[runner_up] = mesh.positions, mesh.positions * 0.3
+        return RolloutResult(finals.astype(np.float32))
+
+    config = PlannerConfig(sampler=SamplerConfig(num_candidates=8),
+                           category_models={mesh.category: ModelChoice("xpbd", 8, rerank_model="mujoco", rerank_top=2)})
+    chosen = plan(mesh, CAMERA, predict, np.random.default_rng(1), config)
+    first, second = asked
+    assert (first.model, first.num_actions, second.model, second.num_actions) == ("xpbd", 9, "mujoco", 2)
+    np.testing.assert_array_equal(second.picks, first.picks[[2, 5]])  # the first model's best two, best first
+    np.testing.assert_array_equal(chosen.action.pick, first.picks[5])  # the second model's choice
+    asked.clear()
+    alone = plan(mesh, CAMERA, predict, np.random.default_rng(1),
+                 dataclasses.replace(config, category_models={mesh.category: ModelChoice("xpbd", 8)}))
+    assert len(asked) == 1
+    np.testing.assert_array_equal(alone.action.pick, first.picks[2])
 
 
 def test_a_category_with_its_own_shares_samples_with_them_and_others_with_the_sampler():

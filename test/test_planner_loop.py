@@ -246,6 +246,33 @@ def test_a_mesh_of_a_category_with_its_own_model_asks_for_it_with_its_candidates
     assert default.model == "" and default.num_actions == K + 1
 
 
+def test_a_cascade_asks_the_second_model_for_the_first_ones_best_and_sends_its_choice():
+    from medor_planner.planner import ModelChoice
+
+    loop, clock = make_loop(planner=PlannerConfig(sampler=SamplerConfig(num_candidates=K), category_models={
+        "Trousers": ModelChoice("xpbd", K, rerank_model="mujoco", rerank_top=2)}))
+    loop.handle(L.CameraUpdate(CAMERA))
+    [first] = of(loop.handle(L.MeshUpdate(dataclasses.replace(sheet(10), category="Trousers"))), L.RequestRollouts)
+    assert first.request.model == "xpbd" and first.request.num_actions == K + 1
+    clock.now += 2.0
+    [second] = of(loop.handle(answer(first)), L.RequestRollouts)  # BEST first, then candidate 0 (ties: the first)
+    assert second.request.model == "mujoco" and second.request_id != first.request_id
+    np.testing.assert_array_equal(second.request.picks, first.request.picks[[BEST, 0]])
+    assert loop.phase == L.Phase.WAITING_FOR_ROLLOUTS
+    assert loop.handle(answer(first)) == []  # the first stage's answer again: not the one awaited now
+    clock.now += 1.0
+    positions = second.request.mesh.positions.astype(np.float32)
+    finals = np.stack([positions, np.repeat(positions.mean(axis=0, keepdims=True), len(positions), axis=0)])
+    commands = loop.handle(L.RolloutsDone(second.request_id, RolloutResult(finals)))  # mujoco keeps BEST
+    [decision] = [c.decision for c in of(commands, L.PublishDecision)]
+    [goal] = of(commands, L.SendGoal)
+    np.testing.assert_array_equal(goal.action.pick, first.request.picks[BEST])
+    assert decision.num_candidates == K + 1 and decision.rollouts_s == pytest.approx(3.0)
+    logs = [c.text for c in commands if isinstance(c, L.Log)]
+    assert any(f"by xpbd), {K + 1} candidates rolled out and the best 2 again with mujoco" in text
+               for text in logs), logs
+
+
 def test_a_canonicalization_decision_pulls_towards_the_goal_when_asked():
     from medor_planner.planner import canonical_goals
     from test_planner import trousers_sheet

@@ -353,7 +353,7 @@ def planned_with(category: str, task: str, method: str, planner_params: dict, se
     the category with: "MODEL, CANDIDATES", for flattening ", REWARD", ", P% outward" when its places
     are pulled outward, ", P% at folds" when its picks are at fold edges and ", P% towards the goal"
     when its pulls head for the goal (" (Q% of them picking what lies most out of place)" with goal
-    picks), e.g. "mujoco, 40, area";
+    picks), ", its best K again with MODEL" for a cascade, e.g. "mujoco, 40, area";
     the results name it, since the shipped per-category table may choose (Random's one candidate
     follows the global shares, not the table's). The VCD-style flattening rows never say "towards the
     goal": their point-cloud mesh has no canonical coordinates to fit a flat pose to, so that share
@@ -372,7 +372,9 @@ def planned_with(category: str, task: str, method: str, planner_params: dict, se
         towards = f", {sampler.goal_probability:.0%} towards the goal" + (
             f" ({sampler.goal_pick_probability:.0%} of them picking what lies most out of place)"
             if sampler.goal_pick_probability > 0 else "")
+    rerank = planner.rerank_for(category) if method not in ("ceiling", "random") else None
     return (f"{model}, {sampler.num_candidates}" + (f", {reward}" if task == "flattening" and method != "random" else "")
+            + (f", its best {rerank[1]} again with {rerank[0]}" if rerank else "")
             + (f", {sampler.outward_probability:.0%} outward" if sampler.outward_probability > 0 else "")
             + (f", {sampler.fold_probability:.0%} at folds" if sampler.fold_probability > 0 else "") + towards)
 

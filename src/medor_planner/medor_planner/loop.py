@@ -47,7 +47,15 @@ from medor_core.types import (
     RolloutResult,
 )
 from medor_core.workspace import WORLD_FRAME
-from medor_planner.planner import Plan, PlannerConfig, best_plan, parse_model_choices, rollout_request, sample_candidates
+from medor_planner.planner import (
+    Plan,
+    PlannerConfig,
+    best_plan,
+    parse_model_choices,
+    rollout_request,
+    sample_candidates,
+    shortlist,
+)
 from medor_planner.sampler import Candidates, SamplerConfig
 
 
@@ -220,6 +228,8 @@ class _Pending:
     model: str = ""  # the dynamics model asked for, "" = the service's default
     resamples: int = 0  # candidate sets sampled again because the no-op was predicted best
     earlier_rollouts_s: float = 0.0  # the rollouts of those earlier sets
+    screened: int = 0  # > 0: the cascade's second stage, re-rating the best of this many candidates
+    screened_noop: float = math.nan  # and the no-op's reward by the first model
     decision: PlannerDecision | None = None
     sent_at: float = 0.0
     heard_at: float = 0.0
@@ -330,18 +340,24 @@ class PlannerLoop:
                                 f"sampling new candidates ({pending.resamples + 1} of {self.config.noop_resamples})"),
                     self._request_rollouts(pending.mesh, resamples=pending.resamples + 1,
                                            earlier_rollouts_s=rollouts_s, earlier_sampling_s=pending.sampling_s)]
-        noop = float(plan.rewards[-1]) if pending.candidates.has_noop else math.nan
+        rerank = self.config.planner.rerank_for(pending.mesh.category)
+        if rerank is not None and not pending.screened:
+            return [self._request_second_stage(pending, plan.rewards, rerank, rollouts_s, scoring_s)]
+        noop = float(plan.rewards[-1]) if pending.candidates.has_noop else pending.screened_noop
+        rolled_out = pending.screened or len(pending.candidates.picks)
         decision = PlannerDecision(index=self.decisions, action=plan.action, noop_reward=noop,
-                                   num_candidates=len(pending.candidates.picks), mesh_source=pending.mesh.source,
+                                   num_candidates=rolled_out, mesh_source=pending.mesh.source,
                                    sampling_s=pending.sampling_s, rollouts_s=rollouts_s, scoring_s=scoring_s,
                                    stamp_ns=pending.mesh.stamp_ns)
         self.decisions += 1
         commands = [PublishPlan(plan, pending.mesh.frame_id),
                     Log("info", f"decision {decision.index}: pick {_xyz(plan.action.pick)} place "
                                 f"{_xyz(plan.action.place)}, predicted reward {plan.reward:.4f} "
-                                f"(no-op {noop:.4f}), {decision.num_candidates} candidates rolled out "
-                                f"with {pending.model or 'the default model'} in {rollouts_s:.1f} s, "
-                                f"scoring {scoring_s:.1f} s"
+                                f"(no-op {noop:.4f}" + (f" by {self._first_model(pending)}" if pending.screened else "")
+                                + f"), {decision.num_candidates} candidates rolled out "
+                                + (f"and the best {len(pending.candidates.picks)} again with {pending.model} "
+                                   if pending.screened else f"with {pending.model or 'the default model'} ")
+                                + f"in {rollouts_s:.1f} s, scoring {scoring_s:.1f} s"
                                 + (f", after {pending.resamples} resample(s) of a winning no-op" if pending.resamples
                                    else "")
                                 + (f" ({self.config.planner.reward_for(pending.mesh.category)} reward)"
@@ -509,6 +525,23 @@ class PlannerLoop:
                                 earlier_rollouts_s=earlier_rollouts_s)
         self.phase = Phase.WAITING_FOR_ROLLOUTS
         return RequestRollouts(request_id, rollout_request(mesh, candidates, model))
+
+    def _request_second_stage(self, pending: _Pending, rewards: np.ndarray, rerank: tuple[str, int],
+                              rollouts_s: float, scoring_s: float) -> RequestRollouts:
+        """A cascade's second stage: roll out the first stage's best candidates again with the second
+        model (its rollouts and scoring counted into the decision's rollout time)."""
+        model, top = rerank
+        finalists = shortlist(pending.candidates, rewards, top)
+        request_id = self._next_request
+        self._next_request += 1
+        self.pending = _Pending(request_id, pending.mesh, finalists, sampling_s=pending.sampling_s,
+                                requested_at=self.clock(), model=model, resamples=pending.resamples,
+                                earlier_rollouts_s=rollouts_s + scoring_s, screened=len(pending.candidates.picks),
+                                screened_noop=float(rewards[-1]) if pending.candidates.has_noop else math.nan)
+        return RequestRollouts(request_id, rollout_request(pending.mesh, finalists, model))
+
+    def _first_model(self, pending: _Pending) -> str:
+        return self.config.planner.model_for(pending.mesh.category) or "the default model"
 
     def _waiting_for(self) -> str:
         if self.camera is None:

@@ -9,7 +9,9 @@ of that drop, without its cost). ``PlannerConfig.category_models`` gives a garme
 dynamics model and candidate count, for flattening its reward, and its shares of outward pulls and
 of picks at fold edges (``parse_model_choices``: planner_node's ``flattening_models``), and the share
 of pulls towards the goal (``sample_candidates`` gives the sampler the goal: for canonicalization the
-goal set, for flattening the flat pose laid where the cloth lies, ``flat_pose_goal``).
+goal set, for flattening the flat pose laid where the cloth lies, ``flat_pose_goal``). An entry's
+``rerank=MODEL/K`` makes the decision a cascade: the category's model rolls out every candidate, and
+a second model rolls out again the K it rates best (``shortlist``), whose rating then chooses.
 """
 
 from __future__ import annotations
@@ -55,6 +57,8 @@ class ModelChoice:
     outward_probability: float | None = None
     fold_probability: float | None = None
     goal_probability: float | None = None
+    rerank_model: str = ""  # a second dynamics model rolling out the rerank_top best candidates again ("" = none)
+    rerank_top: int = 0
 
 
 #: a table entry's options that set a share of the sampler's draws: option name -> ModelChoice field
@@ -63,15 +67,18 @@ SHARE_OPTIONS = {"outward": "outward_probability", "folds": "fold_probability", 
 
 def parse_model_choices(text: str, field_name: str, rewards: bool = True) -> dict[str, ModelChoice]:
     """``"Shirt=mujoco:40:area:outward=1, Trousers=xpbd:500:folds=0.5"`` (comma-separated
-    ``CATEGORY=MODEL:CANDIDATES[:REWARD][:outward=P][:folds=P][:goals=P]``; "" = none) as {category: ModelChoice}.
+    ``CATEGORY=MODEL:CANDIDATES[:REWARD][:outward=P][:folds=P][:goals=P][:rerank=MODEL/K]``; "" = none) as
+    {category: ModelChoice}.
     REWARD (one of ``FLATTENING_REWARDS``) is allowed only with ``rewards`` (the flattening table: a model
     that ranks is planned with ``area``, one that does not with ``discs``, docs/planning.md);
     ``outward=P`` (P in [0, 1]) pulls that share of the category's places away from the cloth's centre,
     ``folds=P`` picks that share at fold edges, ``goals=P`` pulls that share towards the goal
-    (``sample_candidates``). Raises ValueError naming ``field_name`` and the bad
+    (``sample_candidates``), ``rerank=MODEL/K`` rolls out the K best-rated candidates again with MODEL,
+    whose rating chooses among them (K at most CANDIDATES). Raises ValueError naming ``field_name`` and the bad
     entry. (A string rather than a string array: ROS 2 cannot type an empty array given in a parameters
     file.)"""
-    form = "CATEGORY=MODEL:CANDIDATES" + ("[:REWARD]" if rewards else "") + "[:outward=P][:folds=P][:goals=P]"
+    form = ("CATEGORY=MODEL:CANDIDATES" + ("[:REWARD]" if rewards else "")
+            + "[:outward=P][:folds=P][:goals=P][:rerank=MODEL/K]")
     choices = {}
     for entry in (item.strip() for item in text.split(",")):
         if not entry:
@@ -87,10 +94,19 @@ def parse_model_choices(text: str, field_name: str, rewards: bool = True) -> dic
             raise ValueError(f"{field_name}: entry {entry!r}: model {model!r} is not one of {', '.join(DYNAMICS_MODELS)}")
         if not count.isdigit() or not 1 <= int(count) <= 4096:
             raise ValueError(f"{field_name}: entry {entry!r}: candidates {count!r} is not a number in [1, 4096]")
-        reward, shares = "", {}
+        reward, shares, rerank = "", {}, {}
         for option in (part.strip() for part in rest.split(":")) if has_options else ():
             name, is_share, value = option.partition("=")
-            if is_share and name.strip() in SHARE_OPTIONS:
+            if is_share and name.strip() == "rerank":
+                second, _, top = value.strip().partition("/")
+                if second.strip() not in DYNAMICS_MODELS:
+                    raise ValueError(f"{field_name}: entry {entry!r}: rerank model {second.strip()!r} is not one of "
+                                     f"{', '.join(DYNAMICS_MODELS)} (rerank=MODEL/K)")
+                if not top.strip().isdigit() or not 1 <= int(top) <= int(count):
+                    raise ValueError(f"{field_name}: entry {entry!r}: rerank's K {top.strip()!r} is not a number "
+                                     f"in [1, {count}] (rerank=MODEL/K)")
+                rerank = {"rerank_model": second.strip(), "rerank_top": int(top)}
+            elif is_share and name.strip() in SHARE_OPTIONS:
                 name, value = name.strip(), value.strip()
                 try:
                     share = float(value)
@@ -108,7 +124,7 @@ def parse_model_choices(text: str, field_name: str, rewards: bool = True) -> dic
                 reward = option
         if category in choices:
             raise ValueError(f"{field_name}: {category} is named twice")
-        choices[category] = ModelChoice(model, int(count), reward, **shares)
+        choices[category] = ModelChoice(model, int(count), reward, **shares, **rerank)
     return choices
 
 
@@ -137,6 +153,14 @@ class PlannerConfig:
         """The dynamics model to ask for ("" = the service's default)."""
         choice = self.category_models.get(category)
         return "" if choice is None else choice.model
+
+    def rerank_for(self, category: str) -> tuple[str, int] | None:
+        """The second model and how many of the first's best candidates it rolls out again (None = no
+        second stage)."""
+        choice = self.category_models.get(category)
+        if choice is None or not choice.rerank_model:
+            return None
+        return choice.rerank_model, choice.rerank_top
 
     def reward_for(self, category: str) -> str:
         """The flattening reward of the category's meshes."""
@@ -213,6 +237,17 @@ def best_plan(mesh: ClothMesh, candidates: Candidates, result: RolloutResult, co
                 rewards=rewards, candidates=candidates)
 
 
+def shortlist(candidates: Candidates, rewards: np.ndarray, top: int) -> Candidates:
+    """The ``top`` candidates of the highest ``rewards`` ((K,), one per candidate), best first, without
+    the no-op: the second stage of a cascade rolls them out again."""
+    rated = np.argsort(-np.asarray(rewards), kind="stable")
+    if candidates.has_noop:
+        rated = rated[rated != len(candidates.picks) - 1]
+    chosen = rated[:top]
+    return Candidates(picks=candidates.picks[chosen], places=candidates.places[chosen],
+                      pick_vertices=candidates.pick_vertices[chosen], has_noop=False)
+
+
 def rollout_request(mesh: ClothMesh, candidates: Candidates, model: str = "") -> RolloutRequest:
     return RolloutRequest(mesh=mesh, picks=candidates.picks, places=candidates.places,
                           pick_vertices=candidates.pick_vertices, model=model)
@@ -238,6 +273,14 @@ def sample_candidates(mesh: ClothMesh, camera: PinholeCamera, rng: np.random.Gen
 
 def plan(mesh: ClothMesh, camera: PinholeCamera, predict: Callable[[RolloutRequest], RolloutResult],
          rng: np.random.Generator, config: PlannerConfig = PlannerConfig()) -> Plan:
+    """One decision: the best of the sampled candidates, or with a cascade (``PlannerConfig.rerank_for``)
+    the best by the second model among the first model's best."""
     candidates = sample_candidates(mesh, camera, rng, config)
-    return best_plan(mesh, candidates, predict(rollout_request(mesh, candidates, config.model_for(mesh.category))),
-                     config)
+    first = best_plan(mesh, candidates, predict(rollout_request(mesh, candidates, config.model_for(mesh.category))),
+                      config)
+    rerank = config.rerank_for(mesh.category)
+    if rerank is None:
+        return first
+    second_model, top = rerank
+    finalists = shortlist(candidates, first.rewards, top)
+    return best_plan(mesh, finalists, predict(rollout_request(mesh, finalists, second_model)), config)

@@ -77,12 +77,14 @@ PARAMETERS = [
     ParameterSpec("task", "flattening", "flattening or canonicalization", choices=TASKS),
     ParameterSpec("num_candidates", 500, "sampled actions per decision (paper: 500), plus a no-op", low=1, high=4096,
                   read_only=False),
-    ParameterSpec("flattening_models", "", "flattening: CATEGORY=MODEL:CANDIDATES[:REWARD][:outward=P][:folds=P][:goals=P] "
+    ParameterSpec("flattening_models", "", "flattening: CATEGORY=MODEL:CANDIDATES[:REWARD][:outward=P][:folds=P][:goals=P]"
+                  "[:rerank=MODEL/K] "
                   "entries, comma-separated (e.g. Skirt=mujoco:40:area): that category's meshes are rolled out with "
                   "that dynamics model (dynamics_node's model or extra_models) and that many candidates, scored with "
                   "that reward (default flattening_reward), with that share of its places pulled outward (default "
                   "outward_probability), of its picks at fold edges (default fold_probability) and of its pulls "
-                  "towards the goal (default goal_probability); other categories: dynamics_node's model, "
+                  "towards the goal (default goal_probability), and with rerank=MODEL/K the K candidates it rates best "
+                  "rolled out again with that second model, whose rating chooses; other categories: dynamics_node's model, "
                   "num_candidates, flattening_reward, outward_probability, fold_probability and goal_probability"),
     ParameterSpec("canonicalization_models", "", "canonicalization: as flattening_models, without a reward"),
     ParameterSpec("seed", 0, "seed of the action sampler", low=0, high=2**32 - 1),
