@@ -23,14 +23,14 @@ from fit_xpbd_ranking import load_outcomes, predicted_rewards
 from medor_core.atomic import write_atomically
 from medor_dynamics.physics_model import PhysicsModelConfig
 from medor_dynamics.predictor import MODELS, make_model
-from medor_planner.planner import FLATTENING_REWARDS
+from medor_planner.planner import FLATTENING_REWARDS, shortlist_indices
 
 
 def cascade_pick(first: np.ndarray, second: np.ndarray, top: int) -> int:
     """The candidate with the highest ``second`` reward among the ``top`` highest ``first`` rewards
     (first, second: (K,) predicted rewards of the same candidates)."""
-    shortlist = np.argsort(-first, kind="stable")[:top]
-    return int(shortlist[np.argmax(second[shortlist])])
+    finalists = shortlist_indices(first, top)  # as the planner's cascade chooses them
+    return int(finalists[np.argmax(second[finalists])])
 
 
 def main() -> None:

@@ -98,14 +98,14 @@ def parse_model_choices(text: str, field_name: str, rewards: bool = True) -> dic
         for option in (part.strip() for part in rest.split(":")) if has_options else ():
             name, is_share, value = option.partition("=")
             if is_share and name.strip() == "rerank":
-                second, _, top = value.strip().partition("/")
-                if second.strip() not in DYNAMICS_MODELS:
-                    raise ValueError(f"{field_name}: entry {entry!r}: rerank model {second.strip()!r} is not one of "
+                second, _, top = (part.strip() for part in value.partition("/"))
+                if second not in DYNAMICS_MODELS:
+                    raise ValueError(f"{field_name}: entry {entry!r}: rerank model {second!r} is not one of "
                                      f"{', '.join(DYNAMICS_MODELS)} (rerank=MODEL/K)")
-                if not top.strip().isdigit() or not 1 <= int(top) <= int(count):
-                    raise ValueError(f"{field_name}: entry {entry!r}: rerank's K {top.strip()!r} is not a number "
+                if not top.isdigit() or not 1 <= int(top) <= int(count):
+                    raise ValueError(f"{field_name}: entry {entry!r}: rerank's K {top!r} is not a number "
                                      f"in [1, {count}] (rerank=MODEL/K)")
-                rerank = {"rerank_model": second.strip(), "rerank_top": int(top)}
+                rerank = {"rerank_model": second, "rerank_top": int(top)}
             elif is_share and name.strip() in SHARE_OPTIONS:
                 name, value = name.strip(), value.strip()
                 try:
@@ -237,13 +237,19 @@ def best_plan(mesh: ClothMesh, candidates: Candidates, result: RolloutResult, co
                 rewards=rewards, candidates=candidates)
 
 
+def shortlist_indices(rewards: np.ndarray, top: int, has_noop: bool = False) -> np.ndarray:
+    """(at most top,) indices of the highest ``rewards`` ((K,), one per candidate), best first (ties: the
+    earlier), without the no-op (the last) when ``has_noop``."""
+    rated = np.argsort(-np.asarray(rewards), kind="stable")
+    if has_noop:
+        rated = rated[rated != len(rewards) - 1]
+    return rated[:top]
+
+
 def shortlist(candidates: Candidates, rewards: np.ndarray, top: int) -> Candidates:
     """The ``top`` candidates of the highest ``rewards`` ((K,), one per candidate), best first, without
     the no-op: the second stage of a cascade rolls them out again."""
-    rated = np.argsort(-np.asarray(rewards), kind="stable")
-    if candidates.has_noop:
-        rated = rated[rated != len(candidates.picks) - 1]
-    chosen = rated[:top]
+    chosen = shortlist_indices(rewards, top, candidates.has_noop)
     return Candidates(picks=candidates.picks[chosen], places=candidates.places[chosen],
                       pick_vertices=candidates.pick_vertices[chosen], has_noop=False)
 
