@@ -107,3 +107,14 @@ def test_pairing_by_index_takes_states_of_other_starts_and_says_so(tmp_path, cap
     printed = capsys.readouterr().out
     assert "States paired by index alone" in printed
     assert "| Skirt | flattening | 2 | 2 | 0.50 | 0.30 | +0.20 [+0.20, +0.20] |" in printed
+
+
+def test_pairing_by_index_refuses_states_of_other_garments():
+    """Sets whose making passed over other indices (rows record their garment seeds) are not paired."""
+    a = [dict(_row("oracle", s, (0.2,)), garment_seed=8_400_000 + g) for s, g in enumerate((0, 1))]
+    b = [dict(_row("oracle", s, (0.3,)), garment_seed=8_400_000 + g) for s, g in enumerate((0, 2))]
+    with pytest.raises(ValueError, match=r"state 1: A and B planned different garments \(garment seeds 8400001 "
+                                         r"and 8400002\)"):
+        pair_rows(a, b, "oracle", "oracle", same_start=False)
+    older = [_row("oracle", s, (0.3,)) for s in range(2)]  # rows before garment seeds were recorded
+    assert len(pair_rows(a, older, "oracle", "oracle", same_start=False)) == 2

@@ -215,7 +215,25 @@ def test_test_states_made_by_two_processes_are_the_states_made_by_one():
     assert not np.array_equal(alone[0].positions[:, :2], alone[1].positions[:, :2])
 
 
-def test_a_test_state_that_cannot_be_found_stops_every_worker_and_says_which():
+def test_an_index_that_yields_no_state_is_passed_over_alike_by_one_process_and_two(capsys):
+    """Flattening Skirt states of seed 4 with one attempt each and C_0 / C_max < 0.95: index 0 yields
+    none, 1 and 2 do. The set of 2 is indices 1 and 2 (each keeps its own garment seed), with one
+    worker or two, and stderr names the index passed over."""
+    from medor_sim_bridge.episodes import make_test_states_in_parallel
+
+    one_try = dataclasses.replace(QUICK, max_coverage_ratio=0.95, max_attempts=1)
+    spec = TestStateSpec("Skirt", "flattening", count=2, seed=4, resolution=0.03, params=one_try)
+    alone = make_test_states_in_parallel(WorldConfig(), CAMERA, spec, workers=1, primitive=FAST)
+    assert "test state 0 passed over (Skirt state 0: no initial state" in capsys.readouterr().err
+    shared = make_test_states_in_parallel(WorldConfig(), CAMERA, spec, workers=2, primitive=FAST)
+    assert [s.garment_seed for s in alone] == [s.garment_seed for s in shared] == [400_001, 400_002]
+    for one, two in zip(alone, shared):
+        np.testing.assert_array_equal(one.positions, two.positions)
+    with pytest.raises(RuntimeError, match=r"Skirt state 0: .* more than 0\)"):
+        make_test_states_in_parallel(WorldConfig(), CAMERA, dataclasses.replace(spec, max_skipped=0), primitive=FAST)
+
+
+def test_more_indices_without_a_state_than_allowed_stop_every_worker_and_say_which():
     import multiprocessing
 
     from medor_sim_bridge.episodes import make_test_states_in_parallel
@@ -240,35 +258,62 @@ def test_test_states_found_are_kept_and_taken_again_by_a_later_call(tmp_path):
                                          params=never), workers=2, primitive=FAST, keep_dir=tmp_path)
     for one, two in zip(made, again):
         np.testing.assert_array_equal(one.positions, two.positions)
-    with pytest.raises(RuntimeError, match="Skirt state 0"):  # another seed is not taken from there
+    with pytest.raises(RuntimeError, match=r"Skirt state \d"):  # another seed is not taken from there
         make_test_states_in_parallel(WorldConfig(), CAMERA, dataclasses.replace(spec, seed=5, task="flattening",
                                      params=never), primitive=FAST, keep_dir=tmp_path)
 
 
-def test_test_state_cli_keeps_the_states_found_when_one_cannot_be_and_reuses_them(tmp_path, monkeypatch, capsys):
+def test_test_state_cli_passes_over_an_index_without_a_state_and_keeps_what_it_learnt(tmp_path, monkeypatch,
+                                                                                      capsys):
+    """An index that yields no state: the next takes its place; what was found and passed over is kept
+    (``<out>.found/``) through a failure and taken again by the next run, which tries nothing twice."""
     from medor_sim_bridge import episodes
 
     made = []
     real = episodes.generate_test_state
 
-    def second_cannot_be_found(world, camera, spec, index, primitive):
+    def second_yields_none(world, camera, spec, index, primitive):
         made.append(index)
         if index == 1:
-            raise RuntimeError("Shirt state 1: no initial state with C_0 / C_max < 0.7 in 20 attempts")
+            raise episodes.TestStateNotFoundError("Shirt state 1: no initial state with C_0 / C_max < 0.7 in 20 "
+                                                  "attempts")
+        if index == 2 and len(made) == 3:
+            raise KeyboardInterrupt  # the first run stops here
         return real(world, camera, spec, index, primitive)
 
-    monkeypatch.setattr(episodes, "generate_test_state", second_cannot_be_found)
+    monkeypatch.setattr(episodes, "generate_test_state", second_yields_none)
     out = tmp_path / "shirt.npz"
     argv = ["--category", "Shirt", "--task", "canonicalization", "--count", "2", "--resolution", "0.035",
             "--out", str(out)]
-    assert episodes.main(argv) == 2
-    error = capsys.readouterr().err
-    assert "Shirt state 1: no initial state" in error and "smaller --count or another --seed" in error, error
-    assert "Traceback" not in error and not out.exists() and (tmp_path / "shirt.found" / "state-0.npz").exists()
-    monkeypatch.setattr(episodes, "generate_test_state", lambda *args: (made.append(args[3]), real(*args))[1])
+    with pytest.raises(KeyboardInterrupt):
+        episodes.main(argv)
+    found = tmp_path / "shirt.found"
+    assert sorted(p.name for p in found.iterdir()) == ["skipped-1.json", "state-0.npz"] and not out.exists()
+    assert "test state 1 passed over" in capsys.readouterr().err
     assert episodes.main(argv) == 0
-    assert made == [0, 1, 1] and len(load_test_states(out)) == 2  # state 0 was kept, not made again
-    assert not (tmp_path / "shirt.found").exists()
+    assert made == [0, 1, 2, 2]  # state 0 and index 1 were kept, not tried again
+    assert [s.garment_seed for s in load_test_states(out)] == [0, 2] and not found.exists()
+    assert "2 Shirt canonicalization states" in capsys.readouterr().out
+
+
+def test_test_state_cli_says_when_too_many_indices_yield_no_state(tmp_path, monkeypatch, capsys):
+    from medor_sim_bridge import episodes
+
+    real = episodes.generate_test_state
+
+    def none_after_the_first(world, camera, spec, index, primitive):
+        if index:
+            raise episodes.TestStateNotFoundError(f"Shirt state {index}: no initial state")
+        return real(world, camera, spec, index, primitive)
+
+    monkeypatch.setattr(episodes, "generate_test_state", none_after_the_first)
+    out = tmp_path / "shirt.npz"
+    assert episodes.main(["--category", "Shirt", "--task", "canonicalization", "--count", "2", "--resolution",
+                          "0.035", "--out", str(out)]) == 2
+    error = capsys.readouterr().err
+    assert "Shirt state 3: no initial state (3 indices of Shirt canonicalization seed 0 yield no state, more " \
+           "than 2)" in error and "smaller --count or another --seed" in error, error
+    assert "Traceback" not in error and not out.exists() and (tmp_path / "shirt.found" / "state-0.npz").exists()
 
 
 def test_an_attempt_in_which_the_simulator_diverges_is_followed_by_the_next_in_a_fresh_world(monkeypatch):
@@ -300,7 +345,7 @@ def test_a_goal_set_that_diverges_names_the_state_that_cannot_be_made(monkeypatc
         raise SimulationDivergedError("mujoco: vertex -0.022 m below the table")
 
     monkeypatch.setattr(episodes, "goal_set", diverges)
-    spec = TestStateSpec("Dress", "flattening", count=1, seed=24, resolution=0.035, params=QUICK)
+    spec = TestStateSpec("Dress", "flattening", count=1, seed=24, resolution=0.035, params=QUICK, max_skipped=0)
     with pytest.raises(RuntimeError, match=r"Dress state 0: the simulator diverged making its goal set \(garment "
                                            r"seed 2400000: mujoco: vertex -0.022 m below the table\)"):
         make_test_states_in_parallel(WorldConfig(), CAMERA, spec, primitive=FAST)

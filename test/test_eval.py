@@ -273,11 +273,13 @@ def test_the_results_name_what_planned_from_the_flags_or_the_shipped_table(tmp_p
     assert planned("Skirt", **chosen) == "gnn, 300, discs" and planned("Trousers", **chosen) == "xpbd, 500, discs"
 
 
-def test_a_test_state_that_cannot_be_found_ends_the_run_with_what_to_do(tmp_path, monkeypatch, capsys):
+def test_too_many_test_states_that_cannot_be_found_end_the_run_with_what_to_do(tmp_path, monkeypatch, capsys):
     from medor_bringup import eval as medor_eval
+    from medor_sim_bridge.episodes import TestStateNotFoundError
 
     def cannot(*args, **kwargs):
-        raise RuntimeError("Skirt state 2: no initial state with C_0 / C_max < 0.7 in 20 attempts")
+        raise TestStateNotFoundError("Skirt state 2: no initial state with C_0 / C_max < 0.7 in 20 attempts (2 "
+                                     "indices of Skirt flattening seed 0 yield no state, more than 1)")
 
     monkeypatch.setattr(medor_eval, "make_test_states", cannot)
     assert medor_eval.main(["--out", str(tmp_path), "--categories", "Skirt", "--methods", "oracle"]) == 2

@@ -97,7 +97,8 @@ def pair_rows(rows_a: list[dict], rows_b: list[dict], method_a: str, method_b: s
 
     Raises ValueError naming the state when a state index of both runs has a different start (the
     runs were made on different test states) unless ``same_start`` is False (pairing by index alone,
-    ``--pair-by-index``), and when the two runs share no state."""
+    ``--pair-by-index``), when it names different garment seeds (rows that record theirs), and when
+    the two runs share no state."""
     by_key_b = {(r["category"], r["task"], r["state"]): r for r in rows_b if r["method"] == method_b}
     pairs = []
     for row in sorted((r for r in rows_a if r["method"] == method_a),
@@ -106,6 +107,11 @@ def pair_rows(rows_a: list[dict], rows_b: list[dict], method_a: str, method_b: s
         other = by_key_b.get(key)
         if other is None:
             continue
+        seeds = (row.get("garment_seed"), other.get("garment_seed"))
+        if None not in seeds and seeds[0] != seeds[1]:  # a set where other indices yielded no state
+            raise ValueError(f"{row['category']} {row['task']} state {row['state']}: {run_a} and {run_b} planned "
+                             f"different garments (garment seeds {seeds[0]} and {seeds[1]}): their test-state "
+                             f"sets passed over different indices")
         if same_start and not _same_start(_start(row), _start(other)):
             raise ValueError(f"{row['category']} {row['task']} state {row['state']}: {run_a} and {run_b} start "
                              f"from different test states (C_0, C_max, D_0 {_start(row)} against {_start(other)}); "

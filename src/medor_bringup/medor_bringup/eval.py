@@ -153,8 +153,9 @@ def make_test_states(out: Path, categories, tasks, count: int, seed: int, resolu
                      bending_stiffness: float = EvalSettings.bending_stiffness, workers: int = 1,
                      bending_rigidity: float = EvalSettings.bending_rigidity) -> None:
     """Generate the missing test-state files (atomic; the same seed gives the same states, with any
-    number of ``workers`` processes; the states found are kept in ``<file>.found/`` until the file is
-    whole, so that a state that cannot be found costs only itself on the next run). A file made under
+    number of ``workers`` processes; an index that yields no state is passed over for the next unused
+    one; the states found and indices passed over are kept in ``<file>.found/`` until the file is
+    whole, so that a failure costs nothing found on the next run). A file made under
     another ``bending_stiffness`` or ``bending_rigidity`` is refused: its states would not be at rest
     in this simulator."""
     from medor_core.camera import PinholeCamera
@@ -471,7 +472,7 @@ def run_episode(watcher: Watcher, graph: Graph, episode: Episode, state, out: Pa
     return EpisodeResult(method=episode.method, category=episode.category, task=episode.task, state=episode.state,
                          metric=[float(m) for m in metrics], ni=[float(n) for n in nis], c_0=c_0, c_max=c_max, d_0=d_0,
                          outcomes=outcomes, timings=timings, seconds=time.monotonic() - begin, early_stop=early,
-                         planned_with=graph.planned_with)
+                         planned_with=graph.planned_with, garment_seed=int(state.garment_seed))
 
 
 def run_worker(out: Path, episodes: list[Episode], settings: EvalSettings, progress: bool = True) -> None:
@@ -613,7 +614,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as error:
         print(f"medor-eval: error: {error}", file=sys.stderr)
         return 2
-    except RuntimeError as error:  # a test state that cannot be found
+    except RuntimeError as error:  # more state indices that yield no state than --states
         print(f"medor-eval: error: {error}; the states found are kept under {args.out / 'test_states'}: run again "
               "with fewer --states or another --test-seed", file=sys.stderr)
         return 2

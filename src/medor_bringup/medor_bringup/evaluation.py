@@ -272,6 +272,7 @@ class EpisodeResult:
     seconds: float = 0.0
     early_stop: bool = False
     planned_with: str = ""  # the planner's dynamics model, candidates and reward, e.g. "mujoco, 40, area"
+    garment_seed: int | None = None  # the test state's (test seed * 100 000 + its index); None in older rows
 
     def to_json(self) -> dict:
         return asdict(self)

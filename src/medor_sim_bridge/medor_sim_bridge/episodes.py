@@ -30,6 +30,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -231,6 +232,10 @@ class TestState:
         return make_garment(self.category, self.garment_seed, self.resolution)
 
 
+class TestStateNotFoundError(RuntimeError):
+    """A state index of a spec yields no test state (deterministic: trying it again fails again)."""
+
+
 @dataclass(frozen=True)
 class TestStateSpec:
     """Which test states to generate."""
@@ -242,6 +247,11 @@ class TestStateSpec:
     seed: int = 0
     resolution: float = DEFAULT_RESOLUTION_M
     params: EpisodeParams = field(default_factory=EpisodeParams)
+    max_skipped: int | None = None  # indices that yield no state passed over for later ones (None: count)
+
+    @property
+    def skip_limit(self) -> int:
+        return self.count if self.max_skipped is None else self.max_skipped
 
     def garment_seed(self, index: int) -> int:
         """The garment seed of state ``index``."""
@@ -262,8 +272,8 @@ def generate_test_state(world: ClothWorld, camera: PinholeCamera, spec: TestStat
     try:
         goals = goal_set(world, garment, spec.params)
     except SimulationDivergedError as error:  # no goals, so no state of this index (deterministic)
-        raise RuntimeError(f"{spec.category} state {index}: the simulator diverged making its goal set "
-                           f"(garment seed {garment_seed}: {error})") from None
+        raise TestStateNotFoundError(f"{spec.category} state {index}: the simulator diverged making its goal set "
+                                     f"(garment seed {garment_seed}: {error})") from None
     coverage_max = projected_area(goals[0], garment.faces)
     rng = np.random.default_rng([spec.seed, index])
     params = spec.params
@@ -282,84 +292,164 @@ def generate_test_state(world: ClothWorld, camera: PinholeCamera, spec: TestStat
             return TestState(spec.category, garment_seed, spec.resolution, positions.astype(np.float32),
                              float(coverage_0), float(coverage_max), goals, float(world.bending_stiffness),
                              float(world.bending_rigidity))
-    raise RuntimeError(f"{spec.category} state {index}: no initial state with C_0 / C_max < "
-                       f"{spec.params.max_coverage_ratio} in {spec.params.max_attempts} attempts")
+    raise TestStateNotFoundError(f"{spec.category} state {index}: no initial state with C_0 / C_max < "
+                                 f"{spec.params.max_coverage_ratio} in {spec.params.max_attempts} attempts")
 
 
 _worker_world: tuple[WorldConfig, ClothWorld] | None = None  # one world per pool process, reused
 
 
-def _indexed_test_state_in_worker(job: tuple) -> tuple[int, TestState]:
-    """(index, ``generate_test_state``) in a pool process (module level, so that the pool can pickle it)."""
+def _indexed_test_state_in_worker(job: tuple) -> tuple[int, TestState | None, str]:
+    """(index, ``generate_test_state`` or None, why not) in a pool process (module level, so that the
+    pool can pickle it; the reason travels as text, not as an exception, to come back whole)."""
     global _worker_world
     world_config, camera, spec, primitive, index = job
     if _worker_world is None or _worker_world[0] != world_config:
         if _worker_world is not None:
             _worker_world[1].close()
         _worker_world = (world_config, make_world(world_config))
-    return index, generate_test_state(_worker_world[1], camera, spec, index, primitive)
+    try:
+        return index, generate_test_state(_worker_world[1], camera, spec, index, primitive), ""
+    except TestStateNotFoundError as error:
+        return index, None, str(error)
+
+
+def _kept_identity(world_config: WorldConfig, spec: TestStateSpec, index: int) -> dict:
+    """What a kept state or skip of ``keep_dir`` must match to be taken again."""
+    return {"category": spec.category, "task": spec.task, "garment_seed": spec.garment_seed(index),
+            "resolution": spec.resolution, "bending_stiffness": world_config.bending_stiffness,
+            "bending_rigidity": world_config.bending_rigidity}
 
 
 def make_test_states_in_parallel(world_config: WorldConfig, camera: PinholeCamera, spec: TestStateSpec,
                                  workers: int = 1, primitive: PrimitiveParams = PrimitiveParams(),
                                  progress: str | None = None, keep_dir: str | Path | None = None) -> list[TestState]:
-    """The ``spec.count`` states of ``spec`` in index order, made by ``workers`` processes with a world
-    each. State ``i`` depends on ``(spec, i)`` alone, so any number of workers makes the same states;
-    under the bending springs a flattening state takes minutes to find (the C_0 / C_max filter), which
-    is why they are spread. A state that cannot be found raises its RuntimeError at once and stops the
-    other workers. ``keep_dir``: each state found is saved there (``state-<i>.npz``) as soon as it is,
-    and a later call takes it from there instead of making it again (a state of another seed,
-    resolution or bending there is made again). ``progress``: a tqdm label, or None."""
+    """The ``spec.count`` states of ``spec``: those of the first ``spec.count`` indices that yield one,
+    in index order, made by ``workers`` processes with a world each.
+
+    State ``i`` depends on ``(spec, i)`` alone, so any number of workers makes the same states; under
+    the bending springs a flattening state takes minutes to find (the C_0 / C_max filter), which is
+    why they are spread. An index that yields no state (``TestStateNotFoundError``) is passed over,
+    said on stderr, and the next unused index is tried in its place; each state keeps its own index
+    in its garment seed. More than ``spec.skip_limit`` such indices raise TestStateNotFoundError
+    (naming the last one) and stop the other workers. ``keep_dir``: each state found, and each index
+    passed over, is saved there (``state-<i>.npz``, ``skipped-<i>.json``) as soon as it is, and a later
+    call takes it from there instead of trying it again (those of another seed, task, resolution or
+    bending there are tried again). ``progress``: a tqdm label, or None."""
     import multiprocessing
+    import queue
 
     from tqdm import tqdm
 
-    states: list[TestState | None] = [None] * spec.count
+    found_states: dict[int, TestState] = {}
+    skipped: dict[int, str] = {}
     kept = Path(keep_dir) if keep_dir is not None else None
     if kept is not None:
         kept.mkdir(parents=True, exist_ok=True)
-        for index in range(spec.count):
-            path = kept / f"state-{index}.npz"
-            if path.exists():
-                state = load_test_states(path)[0]
-                if (state.category, state.garment_seed, state.resolution, state.bending_stiffness,
-                        state.bending_rigidity) == (spec.category, spec.garment_seed(index), spec.resolution,
-                                                    world_config.bending_stiffness, world_config.bending_rigidity):
-                    states[index] = state
+        for path in kept.glob("state-*.npz"):
+            index = int(path.stem.split("-")[1])
+            state = load_test_states(path)[0]
+            if (state.category, state.garment_seed, state.resolution, state.bending_stiffness,
+                    state.bending_rigidity) == tuple(_kept_identity(world_config, spec, index)[k] for k in
+                                                     ("category", "garment_seed", "resolution", "bending_stiffness",
+                                                      "bending_rigidity")):
+                found_states[index] = state
+        for path in kept.glob("skipped-*.json"):
+            record = json.loads(path.read_text())
+            index = int(path.stem.split("-")[1])
+            if record.get("identity") == _kept_identity(world_config, spec, index):
+                skipped[index] = record["reason"]
 
-    def found(index: int, state: TestState) -> None:
-        states[index] = state
+    bar = tqdm(total=spec.count, desc=progress, unit="state", disable=progress is None)
+
+    def wanted() -> list[int]:
+        """Indices still to try: those of the first count states not yet known, given what is known."""
+        todo, index, have = [], 0, 0
+        while have + len(todo) < spec.count:
+            if index in found_states:
+                have += 1
+            elif index not in skipped:
+                todo.append(index)
+            index += 1
+        return todo
+
+    def record(index: int, state: TestState | None, reason: str) -> None:
+        if state is not None:
+            found_states[index] = state
+            if kept is not None:
+                save_test_states(kept / f"state-{index}.npz", [state])
+            bar.update()
+            return
+        skipped[index] = reason
+        tqdm.write(f"test state {index} passed over ({reason}); the next unused index takes its place",
+                   file=sys.stderr)
         if kept is not None:
-            save_test_states(kept / f"state-{index}.npz", [state])
-        bar.update()
+            _write_atomically(kept / f"skipped-{index}.json",
+                              json.dumps({"identity": _kept_identity(world_config, spec, index), "reason": reason}))
+        if len(skipped) > spec.skip_limit:
+            raise TestStateNotFoundError(f"{reason} ({len(skipped)} indices of {spec.category} {spec.task} seed "
+                                         f"{spec.seed} yield no state, more than {spec.skip_limit})")
 
-    bar = tqdm(total=spec.count, initial=sum(s is not None for s in states), desc=progress, unit="state",
-               disable=progress is None)
-    jobs = [(world_config, camera, spec, primitive, index) for index in range(spec.count) if states[index] is None]
-    if workers <= 1 or len(jobs) <= 1:
-        world = make_world(world_config) if jobs else None
-        try:
-            for job in jobs:
-                found(job[-1], generate_test_state(world, camera, spec, job[-1], primitive))
-            return states
-        finally:
-            if world is not None:
-                world.close()
-            bar.close()
-    # spawn, not fork: the parent may hold ROS or torch threads
-    pool = multiprocessing.get_context("spawn").Pool(min(workers, len(jobs)))
+    def known_first_states() -> list[TestState]:
+        return [found_states[i] for i in sorted(found_states)][:spec.count]
+
     try:
-        for index, state in pool.imap_unordered(_indexed_test_state_in_worker, jobs):
-            found(index, state)
-    except BaseException:
-        pool.terminate()  # each other state is minutes of work: stop them now rather than at exit
-        raise
-    else:
-        pool.close()
+        if len(skipped) > spec.skip_limit:
+            raise TestStateNotFoundError(f"{len(skipped)} indices of {spec.category} {spec.task} seed {spec.seed} "
+                                         f"yield no state (kept in {kept}), more than {spec.skip_limit}")
+        bar.update(spec.count - len(wanted()))
+        todo = wanted()
+        if workers <= 1 or len(todo) <= 1:
+            world = None
+            try:
+                while todo:
+                    if world is None:
+                        world = make_world(world_config)
+                    try:
+                        record(todo[0], generate_test_state(world, camera, spec, todo[0], primitive), "")
+                    except TestStateNotFoundError as error:
+                        record(todo[0], None, str(error))
+                    todo = wanted()
+            finally:
+                if world is not None:
+                    world.close()
+            return known_first_states()
+        # spawn, not fork: the parent may hold ROS or torch threads
+        pool = multiprocessing.get_context("spawn").Pool(min(workers, len(todo)))
+        answers: queue.Queue = queue.Queue()
+        running: set[int] = set()
+        try:
+            while True:
+                for index in wanted():
+                    if index not in running:
+                        running.add(index)
+                        pool.apply_async(_indexed_test_state_in_worker,
+                                         ((world_config, camera, spec, primitive, index),),
+                                         callback=answers.put, error_callback=answers.put)
+                if not running:
+                    break
+                answer = answers.get()
+                if isinstance(answer, BaseException):  # not a state that cannot be found: a bug, raised as is
+                    raise answer
+                index, state, reason = answer
+                running.discard(index)
+                record(index, state, reason)
+        except BaseException:
+            pool.terminate()  # each other state is minutes of work: stop them now rather than at exit
+            raise
+        else:
+            pool.close()
+        finally:
+            pool.join()
+        return known_first_states()
     finally:
-        pool.join()
         bar.close()
-    return states
+
+
+def _write_atomically(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 def save_test_states(path: str | Path, states: list[TestState]) -> None:
@@ -432,7 +522,7 @@ def main(argv: list[str] | None = None) -> int:
                                                                        args.bending_rigidity),
                                               PinholeCamera.top_down(), spec, args.workers, progress="test states",
                                               keep_dir=kept)
-    except RuntimeError as error:  # a state that cannot be found
+    except RuntimeError as error:  # more state indices that yield no state than --count
         print(f"medor-test-states: error: {error}; the states found are kept in {kept}: run again with a smaller "
               "--count or another --seed", file=sys.stderr)
         return 2
