@@ -229,12 +229,12 @@ def test_the_results_name_what_planned_from_the_flags_or_the_shipped_table(tmp_p
         graph.start_planner(seed=0)
         return graph.planned_with
 
-    # the shipped tables (planner.yaml): Shirt flattens with mujoco, 40 and area, Trousers with XPBD, 500 and
-    # discs and mujoco over XPBD's best 10, the other categories with XPBD, 500 and discs; canonicalization with XPBD and 500 everywhere (the goal-pull entries did
+    # the shipped tables (planner.yaml): Shirt flattens with mujoco, 40 and area, the other categories
+    # with XPBD, 500 and discs; canonicalization with XPBD and 500 everywhere (the goal-pull entries did
     # not hold: docs/planning.md)
     assert planned("Shirt") == "mujoco, 40, area" and planned("Shirt", method="medor") == "mujoco, 40, area"
     assert planned("Skirt") == "xpbd, 500, discs" and planned("Dress") == "xpbd, 500, discs"
-    assert planned("Trousers") == "xpbd, 500, discs, its best 10 again with mujoco"  # a cascade: XPBD over 500, mujoco over its best 10
+    assert planned("Trousers") == "xpbd, 500, discs"
     for category in ("Shirt", "Trousers", "Dress"):
         assert planned(category, task="canonicalization") == "xpbd, 500"
     # a table given at run time replaces it
@@ -246,7 +246,7 @@ def test_the_results_name_what_planned_from_the_flags_or_the_shipped_table(tmp_p
     assert planned("Dress", planner_params={"flattening_models": "Dress=xpbd:500:outward=1"}) == \
         "xpbd, 500, discs, 100% outward"
     assert planned("Jumpsuit", planner_params={"outward_probability": 0.5}) == "xpbd, 500, discs, 50% outward"
-    assert planned("Trousers", planner_params={"outward_probability": 0.5}) == "xpbd, 500, discs, its best 10 again with mujoco, 50% outward"
+    assert planned("Trousers", planner_params={"outward_probability": 0.5}) == "xpbd, 500, discs, 50% outward"
     assert planned("Dress", planner_params={"flattening_models": "Dress=xpbd:500:folds=0.5"}) == \
         "xpbd, 500, discs, 50% at folds"
     assert planned("Jumpsuit", planner_params={"fold_probability": 1.0}) == "xpbd, 500, discs, 100% at folds"
@@ -257,10 +257,10 @@ def test_the_results_name_what_planned_from_the_flags_or_the_shipped_table(tmp_p
     assert planned("Trousers", task="canonicalization", planner_params=towards) == "xpbd, 500, 50% towards the goal"
     assert planned("Jumpsuit", planner_params=towards) == "xpbd, 500, discs, 50% towards the goal"
     assert planned("Trousers", planner_params={**towards, "goal_pick_probability": 1.0}) == \
-        "xpbd, 500, discs, its best 10 again with mujoco, 50% towards the goal (100% of them picking what lies most out of place)"
-    assert planned("Trousers", planner_params={"goal_pick_probability": 1.0}) == "xpbd, 500, discs, its best 10 again with mujoco"  # no goal pulls
+        "xpbd, 500, discs, 50% towards the goal (100% of them picking what lies most out of place)"
+    assert planned("Trousers", planner_params={"goal_pick_probability": 1.0}) == "xpbd, 500, discs"  # no goal pulls
     # the VCD-style point-cloud mesh has no flat pose to fit: its flattening draws that share as other pulls
-    assert planned("Trousers", method="vcd", planner_params=towards) == "xpbd, 500, discs, its best 10 again with mujoco"
+    assert planned("Trousers", method="vcd", planner_params=towards) == "xpbd, 500, discs"
     assert planned("Trousers", method="vcd", task="canonicalization", planner_params=towards) == \
         "xpbd, 500, 50% towards the goal"
     assert planned("Shirt", task="canonicalization", planner_params={

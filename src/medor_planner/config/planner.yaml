@@ -17,10 +17,10 @@ planner_node:
     # plans with mujoco"). Dress, Skirt: ahead after 2 actions but not after 3 ("Paired on fresh
     # states"); Trousers, Jumpsuit: XPBD was ahead. Trousers' pulls towards its flat pose (goals=0.5)
     # were +0.10 [+0.01, +0.19] on 8 fresh states, then -0.05 [-0.15, +0.04] on 16 more
-    # (docs/planning.md, "Replicating the goal pulls"). Trousers: a cascade, XPBD over 500 and the
-    # mujoco model over XPBD's best 10, +0.08 [+0.03, +0.15] after 3 on 8 fresh states (docs/planning.md,
-    # "A cascade"; to be replicated)
-    flattening_models: "Shirt=mujoco:40:area, Trousers=xpbd:500:discs:rerank=mujoco/10"
+    # (docs/planning.md, "Replicating the goal pulls"). Trousers' cascade (rerank=mujoco/10: XPBD over
+    # 500, the mujoco model over XPBD's best 10) was +0.08 [+0.03, +0.15] on 8 fresh states, then
+    # -0.07 [-0.19, +0.03] on 16 more (docs/planning.md, "Replicating the cascade"); it stays offered
+    flattening_models: "Shirt=mujoco:40:area"
     # canonicalization: every category with XPBD, 500 and the paper's pulls. Pulls towards the goal
     # (goals=0.5) were ahead on their first 8 fresh states for Trousers and Dress but did not hold on
     # 12 more: Trousers -0.08 [-0.24, +0.07], Dress +0.05 [-0.00, +0.10] after 3 (docs/planning.md,
