@@ -182,3 +182,19 @@ def test_cli_prints_the_table_and_writes_the_preview(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "| Avg. No. of vertices (downsampled) |" in out and all(c in out for c in CATEGORIES)
     assert png.stat().st_size > 10_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+
+def test_no_two_planning_vertices_share_a_sim_vertex():
+    """Jumpsuit 8 700 003 (a test state of seed 87): nearest-neighbour registration put two pairs of
+    planning vertices on one sim vertex each (MuJoCo then merged them). Where points share a nearest
+    vertex the closest keeps it and the other takes its nearest unused one; the rest keep theirs."""
+    from scipy.spatial import cKDTree
+
+    from medor_sim_bridge.garments import _distinct_nearest
+
+    planning = downsample(make_garment("Jumpsuit", 8_700_003))
+    assert len(np.unique(planning.registration)) == planning.num_vertices
+    vertices = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [0.3, 0, 0]])
+    points = np.array([[0.1, 0, 0], [0.05, 0, 0], [1.9, 0, 0]])  # the first two nearest to vertex 0
+    np.testing.assert_array_equal(_distinct_nearest(cKDTree(vertices), points), [3, 0, 2])

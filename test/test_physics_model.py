@@ -174,3 +174,15 @@ def test_the_model_runs_the_linear_bending_it_is_given_and_refuses_a_mesh_beyond
     with pytest.raises(InvalidDataError, match="bending_rigidity: 0.001 N m is beyond the explicit step's stable range"):
         stiff.predict_request(request)
     stiff.close()
+
+
+def test_a_planning_mesh_whose_vertices_once_shared_a_sim_vertex_loads(model):
+    """Jumpsuit 8 700 003's planning mesh had two pairs of vertices at one position each, which
+    MuJoCo's loader merged ("repeated vertex in element"); registered distinctly, it loads."""
+    from medor_sim_bridge.garments import downsample, make_garment
+
+    planning = downsample(make_garment("Jumpsuit", 8_700_003))
+    rest = planning.rest_positions.astype(np.float32)
+    model.load(ClothBody.from_mesh(ClothMesh(positions=rest, faces=planning.faces, rest_positions=rest)),
+               rest.astype(np.float64))
+    assert model.world.positions().shape == (planning.num_vertices, 3)

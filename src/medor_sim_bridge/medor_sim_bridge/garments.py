@@ -98,8 +98,8 @@ class PlanningMesh:
     """The downsampled mesh the dynamics model and the planner work on.
 
     rest_positions: (M, 3) float32, metres; faces: (G, 3) int64;
-    registration: (M,) int64, for each planning vertex the nearest sim-mesh vertex in the rest
-    pose, so that planning positions at any time are ``sim_positions[registration]`` (paper).
+    registration: (M,) int64, for each planning vertex the nearest sim-mesh vertex in the rest pose
+    (no two share one), so that planning positions at any time are ``sim_positions[registration]`` (paper).
     """
 
     rest_positions: np.ndarray
@@ -381,8 +381,32 @@ def _make_sheet(seed: int, resolution: float) -> Garment:
                    openings=(Opening(name="edge", vertices=pattern.boundary.copy()),), resolution=resolution)
 
 
+def _distinct_nearest(tree: cKDTree, points: np.ndarray, candidates: int = 16) -> np.ndarray:
+    """(M,) int64: for each point its nearest vertex of ``tree``, no vertex twice. Where several
+    points share a nearest vertex, the closest keeps it and each other takes its nearest unused one
+    (of its ``candidates`` nearest). Two planning vertices on one sim vertex would move together for
+    ever, and MuJoCo's mesh loader merges vertices at one position (the ``mujoco`` model's flex then
+    has a face with a repeated vertex); a garment of about 20 had such a pair (scipy has no
+    injective nearest-neighbour query, hence by hand)."""
+    distance, nearest = tree.query(points, k=min(candidates, tree.n))
+    distance, nearest = distance.reshape(len(points), -1), nearest.reshape(len(points), -1)
+    registration = nearest[:, 0].copy()
+    taken = set(registration.tolist())
+    unique, counts = np.unique(registration, return_counts=True)
+    for vertex in unique[counts > 1]:
+        sharing = np.flatnonzero(registration == vertex)
+        for point in sharing[np.argsort(distance[sharing, 0], kind="stable")][1:]:
+            free = [v for v in nearest[point, 1:].tolist() if v not in taken]
+            if not free:
+                raise ValueError(f"planning vertex {point}: no unused sim vertex among its {candidates} nearest")
+            registration[point] = free[0]
+            taken.add(free[0])
+    return registration.astype(np.int64)
+
+
 def downsample(garment: Garment, voxel: float = PLANNING_VOXEL_M) -> PlanningMesh:
-    """Vertex clustering of the rest pose (open3d) with nearest-neighbour registration to the sim mesh."""
+    """Vertex clustering of the rest pose (open3d) with nearest-neighbour registration to the sim mesh
+    (each planning vertex a sim vertex of its own: ``_distinct_nearest``)."""
     import open3d as o3d
 
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(garment.rest_positions.astype(np.float64)),
@@ -393,7 +417,7 @@ def downsample(garment: Garment, voxel: float = PLANNING_VOXEL_M) -> PlanningMes
     clustered.remove_duplicated_triangles()
     clustered.remove_unreferenced_vertices()
     positions = np.asarray(clustered.vertices)
-    _, registration = cKDTree(garment.rest_positions).query(positions)
+    registration = _distinct_nearest(cKDTree(garment.rest_positions), positions)
     return PlanningMesh(rest_positions=garment.rest_positions[registration].copy(),
                         faces=np.asarray(clustered.triangles, dtype=np.int64),
                         registration=registration.astype(np.int64))
