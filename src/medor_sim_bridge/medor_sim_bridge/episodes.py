@@ -308,8 +308,14 @@ def _indexed_test_state_in_worker(job: tuple) -> tuple[int, TestState | None, st
         if _worker_world is not None:
             _worker_world[1].close()
         _worker_world = (world_config, make_world(world_config))
+    return _attempt(_worker_world[1], camera, spec, index, primitive)
+
+
+def _attempt(world: ClothWorld, camera: PinholeCamera, spec: TestStateSpec, index: int,
+             primitive: PrimitiveParams) -> tuple[int, TestState | None, str]:
+    """(index, ``generate_test_state`` or None, why not): one index's answer, in this process or a pool's."""
     try:
-        return index, generate_test_state(_worker_world[1], camera, spec, index, primitive), ""
+        return index, generate_test_state(world, camera, spec, index, primitive), ""
     except TestStateNotFoundError as error:
         return index, None, str(error)
 
@@ -397,18 +403,15 @@ def make_test_states_in_parallel(world_config: WorldConfig, camera: PinholeCamer
         if len(skipped) > spec.skip_limit:
             raise TestStateNotFoundError(f"{len(skipped)} indices of {spec.category} {spec.task} seed {spec.seed} "
                                          f"yield no state (kept in {kept}), more than {spec.skip_limit}")
-        bar.update(spec.count - len(wanted()))
         todo = wanted()
+        bar.update(spec.count - len(todo))
         if workers <= 1 or len(todo) <= 1:
             world = None
             try:
                 while todo:
                     if world is None:
                         world = make_world(world_config)
-                    try:
-                        record(todo[0], generate_test_state(world, camera, spec, todo[0], primitive), "")
-                    except TestStateNotFoundError as error:
-                        record(todo[0], None, str(error))
+                    record(*_attempt(world, camera, spec, todo[0], primitive))
                     todo = wanted()
             finally:
                 if world is not None:
