@@ -285,3 +285,14 @@ def test_too_many_test_states_that_cannot_be_found_end_the_run_with_what_to_do(t
     assert medor_eval.main(["--out", str(tmp_path), "--categories", "Skirt", "--methods", "oracle"]) == 2
     error = capsys.readouterr().err
     assert "Skirt state 2: no initial state" in error and "fewer --states or another --test-seed" in error
+
+
+def test_a_planner_that_stopped_is_explained_by_why_it_stopped():
+    from medor_bringup.eval import refused_message
+    from medor_core.types import DecisionState, PlanningRefusedError
+
+    refused = refused_message(PlanningRefusedError("planner_node stopped planning at decision 0: refused"))
+    assert "--dynamics-param max_actions:=N" in refused
+    failed = refused_message(PlanningRefusedError("planner_node stopped planning at decision 0: 3 decisions in a row "
+                                                  "failed", DecisionState.FAILED))
+    assert "dynamics_node's log" in failed and "max_actions" not in failed and "the same command resumes" in failed

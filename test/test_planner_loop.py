@@ -387,3 +387,99 @@ def test_a_dynamics_service_that_comes_back_unblocks_a_refused_loop():
     commands = loop.handle(L.PeersChanged(dynamics_available=True, executor_available=True))  # restarted
     assert "the dynamics service is back: planning again" in [c.text for c in of(commands, L.Log)]
     assert len(of(commands, L.RequestRollouts)) == 1
+
+
+def cascade_loop(**overrides):
+    from medor_planner.planner import ModelChoice
+
+    loop, clock = make_loop(planner=PlannerConfig(sampler=SamplerConfig(num_candidates=K), category_models={
+        "Trousers": ModelChoice("xpbd", K, rerank_model="mujoco", rerank_top=2)}), **overrides)
+    loop.handle(L.CameraUpdate(CAMERA))
+    [first] = of(loop.handle(L.MeshUpdate(dataclasses.replace(sheet(10), category="Trousers"))), L.RequestRollouts)
+    clock.now += 2.0
+    [second] = of(loop.handle(answer(first)), L.RequestRollouts)
+    assert second.request.model == "mujoco"
+    return loop, clock, first, second
+
+
+@pytest.mark.parametrize("failure", ["error", "malformed", "time-out", "vanished"])
+def test_a_failed_second_stage_sends_the_first_stages_choice(failure):
+    # the mujoco model failed on one garment's mesh on every request: the loop used to plan the whole
+    # decision again, for ever (medor-eval waited out its 900 s time-out)
+    loop, clock, first, second = cascade_loop()
+    clock.now += 1.0
+    if failure == "error":
+        commands = loop.handle(L.RolloutsDone(second.request_id, error="ValueError: repeated vertex in element"))
+    elif failure == "malformed":
+        n = second.request.mesh.num_vertices
+        commands = loop.handle(L.RolloutsDone(second.request_id, RolloutResult(np.zeros((5, n, 3), np.float32))))
+    elif failure == "time-out":
+        clock.now += 10.0
+        commands = loop.handle(L.Tick())
+    else:
+        commands = loop.handle(L.PeersChanged(dynamics_available=False, executor_available=True))
+    [goal] = of(commands, L.SendGoal)
+    np.testing.assert_array_equal(goal.action.pick, first.request.picks[BEST])  # xpbd's choice
+    [decision] = [c.decision for c in of(commands, L.PublishDecision)]
+    assert decision.state == DecisionState.DECIDED and decision.num_candidates == K + 1
+    assert decision.noop_reward == pytest.approx(float(of(commands, L.PublishPlan)[0].plan.rewards[-1]))
+    warnings = [c.text for c in of(commands, L.Log) if c.level == "warning"]
+    assert any("the second stage (mujoco over the best 2) failed" in text and "sending xpbd's choice" in text
+               for text in warnings), warnings
+    assert loop.phase == L.Phase.WAITING_FOR_GOAL_RESPONSE and loop.failures == 0
+
+
+def test_a_refused_second_stage_still_blocks_the_loop():
+    loop, _, _, second = cascade_loop()
+    commands = loop.handle(refuse(second))
+    assert [c.decision.state for c in of(commands, L.PublishDecision)] == [DecisionState.REFUSED]
+    assert of(commands, L.SendGoal) == [] and loop.phase == L.Phase.BLOCKED
+
+
+def fail(request: L.RequestRollouts) -> L.RolloutsDone:
+    return L.RolloutsDone(request.request_id, error="ValueError: repeated vertex in element")
+
+
+def test_rollouts_that_fail_max_failures_decisions_in_a_row_publish_a_failed_decision_and_stop():
+    loop, clock = make_loop(max_failures=3)
+    request = start(loop)
+    for attempt in (1, 2):
+        commands = loop.handle(fail(request))
+        assert of(commands, L.PublishDecision) == [] and loop.phase == L.Phase.WAITING_FOR_MESH
+        assert any(f"({attempt} of 3 in a row before planning stops)" in c.text for c in of(commands, L.Log))
+        clock.now += 1.5
+        [request] = of(loop.handle(L.Tick()), L.RequestRollouts)
+    commands = loop.handle(fail(request))
+    [decision] = [c.decision for c in of(commands, L.PublishDecision)]
+    assert decision.state == DecisionState.FAILED and decision.state.is_final and decision.index == 0
+    assert decision.reason == "3 decisions in a row failed, the last: rollouts failed: ValueError: repeated vertex " \
+                              "in element"
+    assert of(commands, L.SendGoal) == [] and loop.phase == L.Phase.BLOCKED
+    clock.now += 5.0
+    assert of(loop.handle(L.Tick()), L.RequestRollouts) == []
+    from medor_core.types import PlanningRefusedError, finished_decisions
+
+    with pytest.raises(PlanningRefusedError, match="stopped planning at decision 0: 3 decisions in a row") as raised:
+        finished_decisions([decision])
+    assert raised.value.state == DecisionState.FAILED
+    # a restarted dynamics service plans again, counting afresh
+    loop.handle(L.PeersChanged(dynamics_available=False, executor_available=True))
+    [again] = of(loop.handle(L.PeersChanged(dynamics_available=True, executor_available=True)), L.RequestRollouts)
+    assert loop.failures == 0
+    assert of(loop.handle(fail(again)), L.PublishDecision) == [] and loop.failures == 1
+
+
+def test_a_decision_that_succeeds_resets_the_count_of_failures_and_zero_retries_for_ever():
+    loop, clock = make_loop(max_failures=2)
+    request = start(loop)
+    loop.handle(fail(request))
+    clock.now += 1.5
+    [request] = of(loop.handle(L.Tick()), L.RequestRollouts)
+    assert of(loop.handle(answer(request)), L.SendGoal) and loop.failures == 0
+    endless, clock = make_loop(max_failures=0)
+    request = start(endless)
+    for _ in range(10):
+        commands = endless.handle(fail(request))
+        assert of(commands, L.PublishDecision) == [] and endless.phase == L.Phase.WAITING_FOR_MESH
+        clock.now += 1.5
+        [request] = of(endless.handle(L.Tick()), L.RequestRollouts)

@@ -647,6 +647,11 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def refused_message(error: Exception) -> str:
+    from medor_core.types import DecisionState
+
+    if getattr(error, "state", None) == DecisionState.FAILED:
+        return (f"medor-eval: error: {error}; dynamics_node's log (under /tmp/medor-eval-*/) says why its model "
+                "fails; the finished episodes are kept, the same command resumes")
     return (f"medor-eval: error: {error}; give planner_node fewer candidates (--candidates, --category-candidates, "
             "--planner-param) or dynamics_node higher limits (--dynamics-param max_actions:=N, "
             "--dynamics-param max_vertex_rollouts:=N); the finished episodes are kept, the same command resumes")

@@ -281,6 +281,7 @@ class DecisionState(enum.IntEnum):
     CANCELED = 5
     LOST = 6
     REFUSED = 7  # the dynamics service refused the rollouts for good: no action was chosen
+    FAILED = 8  # the rollouts failed max_failures decisions in a row: no action was chosen
 
     @property
     def is_final(self) -> bool:
@@ -325,17 +326,22 @@ class PlannerDecision:
 
 
 class PlanningRefusedError(RuntimeError):
-    """The planner published a REFUSED decision: it stopped planning, so waiting for its next
-    action would only time out."""
+    """The planner published a REFUSED or FAILED decision (``state``): it stopped planning, so
+    waiting for its next action would only time out."""
+
+    def __init__(self, message: str, state: DecisionState = DecisionState.REFUSED):
+        super().__init__(message)
+        self.state = state
 
 
 def finished_decisions(decisions: list[PlannerDecision]) -> list[PlannerDecision]:
     """The decisions of ``decisions`` (as published on /medor/decision, in order) that ended;
-    PlanningRefusedError with the planner's reason when one of them was REFUSED."""
+    PlanningRefusedError with the planner's reason when one of them was REFUSED or FAILED."""
     finished = [d for d in decisions if d.state.is_final]
     for decision in finished:
-        if decision.state == DecisionState.REFUSED:
-            raise PlanningRefusedError(f"planner_node stopped planning at decision {decision.index}: {decision.reason}")
+        if decision.state in (DecisionState.REFUSED, DecisionState.FAILED):
+            raise PlanningRefusedError(f"planner_node stopped planning at decision {decision.index}: {decision.reason}",
+                                       decision.state)
     return finished
 
 

@@ -44,6 +44,10 @@ uint8 STATE_LOST = 6
 # limits, a model it does not serve): no action was chosen (pick and place zero, rewards NaN) and
 # reason says why; the planner plans again once its parameters change or the service restarts
 uint8 STATE_REFUSED = 7
+# the decision's rollouts failed (an error, a malformed answer, a time-out) max_failures decisions in a
+# row: no action was chosen (as REFUSED) and reason gives the last failure; the planner plans again
+# once its parameters change or the service restarts
+uint8 STATE_FAILED = 8
 uint8 state
 # PickPlace result outcome (OUTCOME_*), when a result came; reason: the result's or the planner's.
 uint8 outcome

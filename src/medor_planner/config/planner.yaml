@@ -49,6 +49,7 @@ planner_node:
     rollouts_timeout_s: 120.0
     goal_timeout_s: 300.0        # give up on a goal that has heard nothing (response, feedback, result) this long
     retry_delay_s: 1.0
+    max_failures: 3              # decisions in a row whose rollouts fail, then a FAILED decision stops planning (0 = never)
     max_actions: 0               # 0 = keep planning
     dry_run: false               # plan and publish /medor/decision without sending goals (replaying a bag)
     max_vertices: 2000

@@ -17,7 +17,12 @@ the decision and sends nothing, then waits for a newer mesh (replaying a bag). W
 logged and planned around, never fatal: a mesh or an answer that is malformed or beyond the
 limits is dropped; rollouts that fail, time out (``rollouts_timeout_s``) or whose server vanishes
 are given up and planned again after ``retry_delay_s``; a goal that is rejected, or that hears
-nothing for ``goal_timeout_s``, or whose executor vanishes, is given up the same way. Rollouts the
+nothing for ``goal_timeout_s``, or whose executor vanishes, is given up the same way. A cascade's
+second stage only re-rates the first stage's best: when it fails (an error, a malformed answer, a
+time-out, its server gone) the decision sends the first stage's choice, with a warning. Rollouts
+that fail ``max_failures`` decisions in a row (a model error that repeats on this garment would
+otherwise be retried forever) publish the decision as FAILED with the last reason and stop planning
+(phase BLOCKED) as a refusal does. Rollouts the
 service refuses for good (:class:`RolloutsDone` ``refused``: K or the mesh beyond its limits, a model
 it does not serve) would be refused again on every retry: the loop publishes the decision as REFUSED
 with the reason and stops planning (phase BLOCKED) until its parameters change or the dynamics
@@ -64,7 +69,7 @@ class Phase(enum.Enum):
     WAITING_FOR_ROLLOUTS = "waiting for rollouts"
     WAITING_FOR_GOAL_RESPONSE = "waiting for the goal response"
     EXECUTING = "executing"
-    BLOCKED = "blocked: the dynamics service refuses the requests"
+    BLOCKED = "blocked: the dynamics service refuses the requests, or they failed max_failures times in a row"
     DONE = "done"
 
 
@@ -92,6 +97,9 @@ class LoopConfig:
     # when the no-op is predicted best, sample and roll out new candidates on the same mesh up to this
     # many times before sending the no-op (0: send it at once, the paper)
     noop_resamples: int = 0
+    # decisions in a row whose rollouts failed (error, malformed answer, time-out, unscorable) before
+    # the loop publishes a FAILED decision and stops planning; 0: retry for ever
+    max_failures: int = 3
 
 
 def loop_config_from_parameters(values: Mapping) -> LoopConfig:
@@ -117,7 +125,7 @@ def loop_config_from_parameters(values: Mapping) -> LoopConfig:
     return LoopConfig(planner=planner, limits=limits, rollouts_timeout_s=values["rollouts_timeout_s"],
                       goal_timeout_s=values["goal_timeout_s"], retry_delay_s=values["retry_delay_s"],
                       max_actions=values["max_actions"], dry_run=values["dry_run"], method=values["method"],
-                      noop_resamples=values["noop_resamples"])
+                      noop_resamples=values["noop_resamples"], max_failures=values["max_failures"])
 
 
 # --- events ----------------------------------------------------------------------------------------
@@ -230,6 +238,8 @@ class _Pending:
     earlier_rollouts_s: float = 0.0  # the rollouts of those earlier sets
     screened: int = 0  # > 0: the cascade's second stage, re-rating the best of this many candidates
     screened_noop: float = math.nan  # and the no-op's reward by the first model
+    first_plan: Plan | None = None  # the second stage's: the first stage's choice, sent if the second fails
+    first_scoring_s: float = 0.0
     decision: PlannerDecision | None = None
     sent_at: float = 0.0
     heard_at: float = 0.0
@@ -283,6 +293,7 @@ class PlannerLoop:
         self.decisions = 0  # decisions made (the next one's index)
         self.finished = 0  # goals that ended (dry run: decisions)
         self.dropped_meshes = 0
+        self.failures = 0  # decisions in a row whose rollouts failed
         self._next_request = 0
         self._waiting_said = ""
 
@@ -302,6 +313,7 @@ class PlannerLoop:
         if self.phase != Phase.BLOCKED:
             return []
         self.phase = Phase.WAITING_FOR_MESH
+        self.failures = 0
         return [Log("info", "parameters changed: planning again")] + self._maybe_plan()
 
     # -- events ----------------------------------------------------------------------------------
@@ -327,13 +339,14 @@ class PlannerLoop:
             return self._block(pending, event.error or "refused without a reason", rollouts_s)
         problem = event.error or self._result_problem(event.result, pending)
         if problem:
-            return self._give_up(f"rollouts failed: {problem}")
+            return self._fail(f"rollouts failed: {problem}")
         begin = self.clock()
         try:
             plan = best_plan(pending.mesh, pending.candidates, event.result, self.config.planner, self.config.method)
         except InvalidDataError as error:  # e.g. canonicalization on a mesh without rest pose
-            return self._give_up(f"cannot score the rollouts: {error}")
+            return self._fail(f"cannot score the rollouts: {error}")
         scoring_s = self.clock() - begin
+        self.failures = 0
         noop_won = pending.candidates.has_noop and int(np.argmax(plan.rewards)) == len(plan.rewards) - 1
         if noop_won and pending.resamples < self.config.noop_resamples:
             return [Log("info", f"decision {self.decisions}: the no-op is predicted best ({plan.reward:.4f}); "
@@ -342,9 +355,21 @@ class PlannerLoop:
                                            earlier_rollouts_s=rollouts_s, earlier_sampling_s=pending.sampling_s)]
         rerank = self.config.planner.rerank_for(pending.mesh.category)
         if rerank is not None and not pending.screened:
-            return [self._request_second_stage(pending, plan.rewards, rerank, rollouts_s, scoring_s)]
-        noop = float(plan.rewards[-1]) if pending.candidates.has_noop else pending.screened_noop
-        rolled_out = pending.screened or len(pending.candidates.picks)
+            return [self._request_second_stage(pending, plan, rerank, rollouts_s, scoring_s)]
+        if pending.screened:
+            noop, how = pending.screened_noop, (f"by {self._first_model(pending)}), {pending.screened} candidates "
+                                                f"rolled out and the best {len(pending.candidates.picks)} again "
+                                                f"with {pending.model}")
+        else:
+            noop = float(plan.rewards[-1]) if pending.candidates.has_noop else math.nan
+            how = f"), {len(pending.candidates.picks)} candidates rolled out with {pending.model or 'the default model'}"
+        return self._decide(pending, plan, noop, pending.screened or len(pending.candidates.picks), how, rollouts_s,
+                            scoring_s)
+
+    def _decide(self, pending: _Pending, plan: Plan, noop: float, rolled_out: int, how: str, rollouts_s: float,
+                scoring_s: float) -> list:
+        """Publish the decision for ``plan`` and send its action (dry run: only publish); ``how``
+        ends the log's no-op bracket and says what was rolled out with which model."""
         decision = PlannerDecision(index=self.decisions, action=plan.action, noop_reward=noop,
                                    num_candidates=rolled_out, mesh_source=pending.mesh.source,
                                    sampling_s=pending.sampling_s, rollouts_s=rollouts_s, scoring_s=scoring_s,
@@ -353,11 +378,7 @@ class PlannerLoop:
         commands = [PublishPlan(plan, pending.mesh.frame_id),
                     Log("info", f"decision {decision.index}: pick {_xyz(plan.action.pick)} place "
                                 f"{_xyz(plan.action.place)}, predicted reward {plan.reward:.4f} "
-                                f"(no-op {noop:.4f}" + (f" by {self._first_model(pending)}" if pending.screened else "")
-                                + f"), {decision.num_candidates} candidates rolled out "
-                                + (f"and the best {len(pending.candidates.picks)} again with {pending.model} "
-                                   if pending.screened else f"with {pending.model or 'the default model'} ")
-                                + f"in {rollouts_s:.1f} s, scoring {scoring_s:.1f} s"
+                                f"(no-op {noop:.4f}{how} in {rollouts_s:.1f} s, scoring {scoring_s:.1f} s"
                                 + (f", after {pending.resamples} resample(s) of a winning no-op" if pending.resamples
                                    else "")
                                 + (f" ({self.config.planner.reward_for(pending.mesh.category)} reward)"
@@ -408,6 +429,7 @@ class PlannerLoop:
             commands.append(Log("info", "the dynamics service is available"))
             if self.phase == Phase.BLOCKED:  # restarted, perhaps with other limits or models
                 self.phase = Phase.WAITING_FOR_MESH
+                self.failures = 0
                 commands.append(Log("info", "the dynamics service is back: planning again"))
         if not self.config.dry_run:
             if self.executor_available and not event.executor_available:
@@ -417,7 +439,11 @@ class PlannerLoop:
         self.dynamics_available = event.dynamics_available
         self.executor_available = event.executor_available or self.config.dry_run
         if self.phase == Phase.WAITING_FOR_ROLLOUTS and not self.dynamics_available:
-            commands += self._give_up("the dynamics service vanished while rolling out; planning again when it is back")
+            if self.pending.screened:  # the first stage's choice stands; the executor may still take it
+                commands += self._fall_back("the dynamics service vanished")
+            else:
+                commands += self._give_up("the dynamics service vanished while rolling out; planning again when it "
+                                          "is back")
         elif self.phase in (Phase.WAITING_FOR_GOAL_RESPONSE, Phase.EXECUTING) and not self.executor_available:
             commands += self._end_goal(DecisionState.LOST, PickPlaceOutcome.ERROR,
                                        "the executor vanished during the goal; planning again when it is back",
@@ -427,7 +453,7 @@ class PlannerLoop:
     def _on_tick(self, _event: Tick) -> list:
         now = self.clock()
         if self.phase == Phase.WAITING_FOR_ROLLOUTS and now - self.pending.requested_at > self.config.rollouts_timeout_s:
-            return self._give_up(f"the dynamics service did not answer within {self.config.rollouts_timeout_s} s")
+            return self._fail(f"the dynamics service did not answer within {self.config.rollouts_timeout_s} s")
         if (self.phase in (Phase.WAITING_FOR_GOAL_RESPONSE, Phase.EXECUTING)
                 and now - self.pending.heard_at > self.config.goal_timeout_s):
             request_id = self.pending.request_id
@@ -462,25 +488,57 @@ class PlannerLoop:
         self.retry_not_before = self.clock() + self.config.retry_delay_s
         return [Log("error", reason)]
 
+    def _fail(self, reason: str) -> list:
+        """The rollouts in progress failed for ``reason``. A second stage falls back to the first
+        stage's choice; a first stage is planned again after the retry delay, or, the
+        ``max_failures``-th decision in a row to fail, published as FAILED and planning stops."""
+        pending = self.pending
+        if pending.screened:
+            return self._fall_back(reason)
+        self.failures += 1
+        limit = self.config.max_failures
+        if not limit or self.failures < limit:
+            return self._give_up(reason + (f" ({self.failures} of {limit} in a row before planning stops)" if limit
+                                           else ""))
+        rollouts_s = pending.earlier_rollouts_s + self.clock() - pending.requested_at
+        return self._stop(pending, DecisionState.FAILED, f"{limit} decisions in a row failed, the last: {reason}",
+                          rollouts_s, "Planning stopped until the planner's parameters change or the dynamics "
+                                      "service restarts (its log says why its model fails)")
+
+    def _fall_back(self, reason: str) -> list:
+        """The cascade's second stage failed: decide with the first stage's choice (its time and
+        scoring kept as they were, the wait for the second stage counted into the rollouts)."""
+        pending = self.pending
+        first = self._first_model(pending)
+        rollouts_s = pending.earlier_rollouts_s - pending.first_scoring_s + self.clock() - pending.requested_at
+        warning = Log("warning", f"decision {self.decisions}: the second stage ({pending.model} over the best "
+                                 f"{len(pending.candidates.picks)}) failed: {reason}; sending {first}'s choice")
+        how = f"), {pending.screened} candidates rolled out with {first} (the second stage failed)"
+        return [warning] + self._decide(pending, pending.first_plan, pending.screened_noop, pending.screened, how,
+                                        rollouts_s, pending.first_scoring_s)
+
     def _block(self, pending: _Pending, reason: str, rollouts_s: float) -> list:
         """The service refused the decision's rollouts for good: publish the decision as REFUSED and
         stop planning (retrying the same request would be refused again, forever)."""
+        task = self.config.planner.task
+        return self._stop(pending, DecisionState.REFUSED, f"the dynamics service refused the rollouts: {reason}",
+                          rollouts_s, f"Planning stopped until the planner's parameters change (num_candidates, "
+                                      f"{task}_models) or the dynamics service restarts (its max_actions, "
+                                      "max_vertex_rollouts, extra_models)")
+
+    def _stop(self, pending: _Pending, state: DecisionState, reason: str, rollouts_s: float, advice: str) -> list:
+        """Publish the decision as ``state`` (no action chosen) and stop planning (phase BLOCKED)."""
         decision = PlannerDecision(index=self.decisions, action=PickPlaceAction(np.zeros(3), np.zeros(3),
                                                                                 method=self.config.method),
                                    num_candidates=len(pending.candidates.picks), mesh_source=pending.mesh.source,
-                                   sampling_s=pending.sampling_s, rollouts_s=rollouts_s, state=DecisionState.REFUSED,
-                                   reason=f"the dynamics service refused the rollouts: {reason}",
-                                   stamp_ns=pending.mesh.stamp_ns)
+                                   sampling_s=pending.sampling_s, rollouts_s=rollouts_s, state=state,
+                                   reason=reason, stamp_ns=pending.mesh.stamp_ns)
         self.decisions += 1
         self.pending = None
         self.phase = Phase.BLOCKED
-        task = self.config.planner.task
         return [PublishDecision(decision),
-                Log("error", f"decision {decision.index}: the dynamics service refused the rollouts of "
-                             f"{decision.num_candidates} candidates with {pending.model or 'the default model'} "
-                             f"for good: {reason}. Planning stopped until the planner's parameters change "
-                             f"(num_candidates, {task}_models) or the dynamics service restarts (its max_actions, "
-                             "max_vertex_rollouts, extra_models)")]
+                Log("error", f"decision {decision.index}: {state.name.lower()}: {decision.num_candidates} candidates "
+                             f"with {pending.model or 'the default model'}: {reason}. {advice}")]
 
     def _end_goal(self, state: DecisionState, outcome: PickPlaceOutcome, reason: str, retry: bool,
                   first_frame_stamp_ns: int = 0) -> list:
@@ -526,18 +584,21 @@ class PlannerLoop:
         self.phase = Phase.WAITING_FOR_ROLLOUTS
         return RequestRollouts(request_id, rollout_request(mesh, candidates, model))
 
-    def _request_second_stage(self, pending: _Pending, rewards: np.ndarray, rerank: tuple[str, int],
+    def _request_second_stage(self, pending: _Pending, plan: Plan, rerank: tuple[str, int],
                               rollouts_s: float, scoring_s: float) -> RequestRollouts:
         """A cascade's second stage: roll out the first stage's best candidates again with the second
-        model (its rollouts and scoring counted into the decision's rollout time)."""
+        model (its rollouts and scoring counted into the decision's rollout time); ``plan``, the first
+        stage's choice, is kept to send if the second stage fails."""
         model, top = rerank
+        rewards = plan.rewards
         finalists = shortlist(pending.candidates, rewards, top)
         request_id = self._next_request
         self._next_request += 1
         self.pending = _Pending(request_id, pending.mesh, finalists, sampling_s=pending.sampling_s,
                                 requested_at=self.clock(), model=model, resamples=pending.resamples,
                                 earlier_rollouts_s=rollouts_s + scoring_s, screened=len(pending.candidates.picks),
-                                screened_noop=float(rewards[-1]) if pending.candidates.has_noop else math.nan)
+                                screened_noop=float(rewards[-1]) if pending.candidates.has_noop else math.nan,
+                                first_plan=plan, first_scoring_s=scoring_s)
         return RequestRollouts(request_id, rollout_request(pending.mesh, finalists, model))
 
     def _first_model(self, pending: _Pending) -> str:

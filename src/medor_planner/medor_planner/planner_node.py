@@ -133,6 +133,8 @@ PARAMETERS = [
                   high=3600.0, read_only=False),
     ParameterSpec("retry_delay_s", 1.0, "wait this long before planning again after a failure", low=0.0, high=60.0,
                   read_only=False),
+    ParameterSpec("max_failures", 3, "decisions in a row whose rollouts fail before a FAILED decision stops "
+                  "planning (0 = retry for ever)", low=0, high=10**6, read_only=False),
     ParameterSpec("max_actions", 0, "stop planning after this many finished goals (0 = never)", low=0, high=10**6,
                   read_only=False),
     ParameterSpec("dry_run", False, "plan and publish decisions without sending goals (replaying a bag)"),
