@@ -198,3 +198,33 @@ def test_no_two_planning_vertices_share_a_sim_vertex():
     vertices = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [0.3, 0, 0]])
     points = np.array([[0.1, 0, 0], [0.05, 0, 0], [1.9, 0, 0]])  # the first two nearest to vertex 0
     np.testing.assert_array_equal(_distinct_nearest(cKDTree(vertices), points), [3, 0, 2])
+
+
+@pytest.mark.parametrize("seed", [8_700_000, 8_700_003])
+def test_registration_keeps_the_single_nearest_vertex_of_every_unshared_planning_vertex(seed):
+    """Many planning vertices lie exactly as far from two sim vertices (between a garment's layers);
+    the distinct registration must break those ties as the single-neighbour query always did, or
+    the planning mesh of every garment changes (a query for 16 neighbours moved 58 of the 251
+    vertices of Jumpsuit 8 700 000, up to 2 cm, away from the meshes the models were trained on)."""
+    from scipy.spatial import cKDTree
+
+    from medor_sim_bridge.garments import PLANNING_VOXEL_M, _cluster_rest_pose
+
+    garment = make_garment("Jumpsuit", seed)
+    centroids, _ = _cluster_rest_pose(garment, PLANNING_VOXEL_M)
+    _, single = cKDTree(garment.rest_positions).query(centroids)
+    unique, counts = np.unique(single, return_counts=True)
+    unshared = ~np.isin(single, unique[counts > 1])
+    assert unshared.sum() >= len(single) - 4
+    np.testing.assert_array_equal(downsample(garment).registration[unshared], single[unshared])
+
+
+def test_a_tie_between_two_layers_goes_where_the_single_nearest_query_sends_it():
+    from scipy.spatial import cKDTree
+
+    from medor_sim_bridge.garments import _distinct_nearest
+
+    layers = np.array([[0.0, 0, -0.01], [0.0, 0, 0.01], [0.05, 0, -0.01], [0.05, 0, 0.01]])
+    centroids = np.array([[0.0, 0, 0], [0.05, 0, 0]])  # each exactly between its two layers
+    tree = cKDTree(layers)
+    np.testing.assert_array_equal(_distinct_nearest(tree, centroids), tree.query(centroids)[1])

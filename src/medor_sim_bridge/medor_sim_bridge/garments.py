@@ -387,16 +387,23 @@ def _distinct_nearest(tree: cKDTree, points: np.ndarray, candidates: int = 16) -
     (of its ``candidates`` nearest). Two planning vertices on one sim vertex would move together for
     ever, and MuJoCo's mesh loader merges vertices at one position (the ``mujoco`` model's flex then
     has a face with a repeated vertex); a garment of about 20 had such a pair (scipy has no
-    injective nearest-neighbour query, hence by hand)."""
-    distance, nearest = tree.query(points, k=min(candidates, tree.n))
-    distance, nearest = distance.reshape(len(points), -1), nearest.reshape(len(points), -1)
-    registration = nearest[:, 0].copy()
+    injective nearest-neighbour query, hence by hand).
+
+    The nearest vertex is the one a single-neighbour query names: many planning vertices lie exactly
+    as far from two sim vertices (a cluster's centroid between the two layers of a garment), and a
+    query for more neighbours breaks those ties otherwise (measured: 15-25% of a Jumpsuit's planning
+    vertices moved, up to 2 cm), which would change the planning mesh of every garment, not only of
+    those with a shared vertex."""
+    distance, registration = tree.query(points)
+    registration = np.asarray(registration, np.int64).reshape(len(points)).copy()
+    distance = np.asarray(distance).reshape(len(points))
     taken = set(registration.tolist())
     unique, counts = np.unique(registration, return_counts=True)
     for vertex in unique[counts > 1]:
         sharing = np.flatnonzero(registration == vertex)
-        for point in sharing[np.argsort(distance[sharing, 0], kind="stable")][1:]:
-            free = [v for v in nearest[point, 1:].tolist() if v not in taken]
+        for point in sharing[np.argsort(distance[sharing], kind="stable")][1:]:
+            _, nearest = tree.query(points[point], k=min(candidates, tree.n))
+            free = [v for v in np.atleast_1d(nearest).tolist() if v not in taken]
             if not free:
                 raise ValueError(f"planning vertex {point}: no unused sim vertex among its {candidates} nearest")
             registration[point] = free[0]
@@ -404,9 +411,9 @@ def _distinct_nearest(tree: cKDTree, points: np.ndarray, candidates: int = 16) -
     return registration.astype(np.int64)
 
 
-def downsample(garment: Garment, voxel: float = PLANNING_VOXEL_M) -> PlanningMesh:
-    """Vertex clustering of the rest pose (open3d) with nearest-neighbour registration to the sim mesh
-    (each planning vertex a sim vertex of its own: ``_distinct_nearest``)."""
+def _cluster_rest_pose(garment: Garment, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Vertex clustering of the rest pose (open3d): the clusters' centroids (P, 3) float64 and the
+    faces between them (G, 3) int64."""
     import open3d as o3d
 
     mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(garment.rest_positions.astype(np.float64)),
@@ -416,8 +423,13 @@ def downsample(garment: Garment, voxel: float = PLANNING_VOXEL_M) -> PlanningMes
     clustered.remove_degenerate_triangles()
     clustered.remove_duplicated_triangles()
     clustered.remove_unreferenced_vertices()
-    positions = np.asarray(clustered.vertices)
-    registration = _distinct_nearest(cKDTree(garment.rest_positions), positions)
-    return PlanningMesh(rest_positions=garment.rest_positions[registration].copy(),
-                        faces=np.asarray(clustered.triangles, dtype=np.int64),
+    return np.asarray(clustered.vertices), np.asarray(clustered.triangles, dtype=np.int64)
+
+
+def downsample(garment: Garment, voxel: float = PLANNING_VOXEL_M) -> PlanningMesh:
+    """Vertex clustering of the rest pose (open3d) with nearest-neighbour registration to the sim mesh
+    (each planning vertex a sim vertex of its own: ``_distinct_nearest``)."""
+    centroids, faces = _cluster_rest_pose(garment, voxel)
+    registration = _distinct_nearest(cKDTree(garment.rest_positions), centroids)
+    return PlanningMesh(rest_positions=garment.rest_positions[registration].copy(), faces=faces,
                         registration=registration.astype(np.int64))
