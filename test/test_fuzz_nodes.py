@@ -236,7 +236,7 @@ def test_planner_node_survives_malformed_meshes_cameras_and_rollout_answers_and_
     info_pub = node.create_publisher(CameraInfo, topics.CAMERA_INFO_TOPIC, qos.LATCHED_STATE_QOS)
     pose_pub = node.create_publisher(TransformStamped, topics.CAMERA_POSE_TOPIC, qos.LATCHED_STATE_QOS)
     process = start("planner_node", {"mesh_topic": "/fuzz/mesh", "num_candidates": 10, "dry_run": True,
-                                     "retry_delay_s": 0.0})
+                                     "retry_delay_s": 0.0, "max_failures": 0})  # 15 bad answers in a row: keep going
     camera = PinholeCamera.top_down()
     sheet = flat_sheet(4, 0.1)
     try:
@@ -282,6 +282,54 @@ def test_planner_node_survives_malformed_meshes_cameras_and_rollout_answers_and_
         node.destroy_node()
         output = stop_process(process)
     assert "dropped a mesh" in output and "rollouts failed" in output and "dropped a CameraInfo" in output
+
+
+def test_planner_node_publishes_a_failed_decision_after_max_failures_bad_answers_and_stops_asking(ros_context):
+    from geometry_msgs.msg import TransformStamped
+    from medor_msgs.msg import ClothMesh as ClothMeshMsg
+    from medor_msgs.msg import PlannerDecision
+    from medor_msgs.srv import PredictRollouts
+    from sensor_msgs.msg import CameraInfo
+
+    from medor_core import codecs, qos, topics
+    from medor_core.camera import PinholeCamera
+    from medor_core.types import CameraPose, DecisionState
+    from test_xpbd import flat_sheet
+
+    node, executor = make_node(ros_context, "fuzz_planner_failures")
+    decisions, requests = [], []
+    node.create_subscription(PlannerDecision, topics.DECISION_TOPIC,
+                             lambda m: decisions.append(codecs.planner_decision_from_msg(m)), qos.EVENT_QOS)
+
+    def serve(request, response):  # a dynamics service whose model breaks on this mesh: every answer wrong
+        requests.append(request)
+        response.success, response.num_actions, response.num_vertices = True, 0, request.mesh.num_vertices
+        return response
+
+    node.create_service(PredictRollouts, topics.PREDICT_ROLLOUTS_SERVICE, serve)
+    mesh_pub = node.create_publisher(ClothMeshMsg, "/fuzz/mesh", qos.LATCHED_STATE_QOS)
+    info_pub = node.create_publisher(CameraInfo, topics.CAMERA_INFO_TOPIC, qos.LATCHED_STATE_QOS)
+    pose_pub = node.create_publisher(TransformStamped, topics.CAMERA_POSE_TOPIC, qos.LATCHED_STATE_QOS)
+    process = start("planner_node", {"mesh_topic": "/fuzz/mesh", "num_candidates": 10, "dry_run": True,
+                                     "retry_delay_s": 0.0, "max_failures": 3})
+    camera = PinholeCamera.top_down()
+    try:
+        subscribed = lambda: min(p.get_subscription_count() for p in (mesh_pub, info_pub, pose_pub)) > 0  # noqa: E731
+        assert spin_until(executor, subscribed, 60.0), stop_process(process)
+        info_pub.publish(codecs.camera_info_to_msg(camera.intrinsics))
+        pose_pub.publish(codecs.camera_pose_to_msg(CameraPose(camera.world_from_camera)))
+        mesh_pub.publish(codecs.cloth_mesh_to_msg(flat_sheet(4, 0.1)))
+        assert spin_until(executor, lambda: bool(decisions), 60.0), stop_process(process)
+        spin_until(executor, lambda: False, 1.0)  # no more requests come
+        [failed] = decisions
+        assert failed.state == DecisionState.FAILED and len(requests) == 3
+        assert failed.reason.startswith("3 decisions in a row failed, the last: rollouts failed: final_positions")
+        assert process.poll() is None
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        output = stop_process(process)
+    assert "decision 0: failed" in output and "Planning stopped" in output
 
 
 @pytest.mark.parametrize("name, overrides", [
