@@ -244,6 +244,10 @@ class _Pending:
     sent_at: float = 0.0
     heard_at: float = 0.0
 
+    def rollouts_s(self, now: float) -> float:
+        """The decision's rollout time so far: the earlier sets' and this request's wait."""
+        return self.earlier_rollouts_s + now - self.requested_at
+
 
 def _xyz(point: np.ndarray) -> str:
     return "(" + ", ".join(f"{float(v):.3f}" for v in point) + ")"
@@ -334,7 +338,7 @@ class PlannerLoop:
         pending = self.pending
         if self.phase != Phase.WAITING_FOR_ROLLOUTS or pending is None or event.request_id != pending.request_id:
             return []  # an answer we gave up on
-        rollouts_s = pending.earlier_rollouts_s + self.clock() - pending.requested_at
+        rollouts_s = pending.rollouts_s(self.clock())
         if event.refused:
             return self._block(pending, event.error or "refused without a reason", rollouts_s)
         problem = event.error or self._result_problem(event.result, pending)
@@ -500,7 +504,7 @@ class PlannerLoop:
         if not limit or self.failures < limit:
             return self._give_up(reason + (f" ({self.failures} of {limit} in a row before planning stops)" if limit
                                            else ""))
-        rollouts_s = pending.earlier_rollouts_s + self.clock() - pending.requested_at
+        rollouts_s = pending.rollouts_s(self.clock())
         return self._stop(pending, DecisionState.FAILED, f"{limit} decisions in a row failed, the last: {reason}",
                           rollouts_s, "Planning stopped until the planner's parameters change or the dynamics "
                                       "service restarts (its log says why its model fails)")
@@ -510,7 +514,7 @@ class PlannerLoop:
         scoring kept as they were, the wait for the second stage counted into the rollouts)."""
         pending = self.pending
         first = self._first_model(pending)
-        rollouts_s = pending.earlier_rollouts_s - pending.first_scoring_s + self.clock() - pending.requested_at
+        rollouts_s = pending.rollouts_s(self.clock()) - pending.first_scoring_s
         warning = Log("warning", f"decision {self.decisions}: the second stage ({pending.model} over the best "
                                  f"{len(pending.candidates.picks)}) failed: {reason}; sending {first}'s choice")
         how = f"), {pending.screened} candidates rolled out with {first} (the second stage failed)"

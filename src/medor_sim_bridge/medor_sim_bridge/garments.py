@@ -395,7 +395,7 @@ def _distinct_nearest(tree: cKDTree, points: np.ndarray, candidates: int = 16) -
     vertices moved, up to 2 cm), which would change the planning mesh of every garment, not only of
     those with a shared vertex."""
     distance, registration = tree.query(points)
-    registration = np.asarray(registration, np.int64).reshape(len(points)).copy()
+    registration = np.array(registration, np.int64).reshape(len(points))
     distance = np.asarray(distance).reshape(len(points))
     taken = set(registration.tolist())
     unique, counts = np.unique(registration, return_counts=True)
@@ -408,7 +408,7 @@ def _distinct_nearest(tree: cKDTree, points: np.ndarray, candidates: int = 16) -
                 raise ValueError(f"planning vertex {point}: no unused sim vertex among its {candidates} nearest")
             registration[point] = free[0]
             taken.add(free[0])
-    return registration.astype(np.int64)
+    return registration
 
 
 def _cluster_rest_pose(garment: Garment, voxel: float) -> tuple[np.ndarray, np.ndarray]:
@@ -432,4 +432,4 @@ def downsample(garment: Garment, voxel: float = PLANNING_VOXEL_M) -> PlanningMes
     centroids, faces = _cluster_rest_pose(garment, voxel)
     registration = _distinct_nearest(cKDTree(garment.rest_positions), centroids)
     return PlanningMesh(rest_positions=garment.rest_positions[registration].copy(), faces=faces,
-                        registration=registration.astype(np.int64))
+                        registration=registration)
