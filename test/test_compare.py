@@ -118,3 +118,42 @@ def test_pairing_by_index_refuses_states_of_other_garments():
         pair_rows(a, b, "oracle", "oracle", same_start=False)
     older = [_row("oracle", s, (0.3,)) for s in range(2)]  # rows before garment seeds were recorded
     assert len(pair_rows(a, older, "oracle", "oracle", same_start=False)) == 2
+
+
+def _seeded(method, state, seed, ni, garment=8_700_000):
+    return dict(_row(method, state, ni), sampler_seed=seed, garment_seed=garment + state)
+
+
+def test_sampler_seeds_pair_by_seed_and_count_a_state_once():
+    """Rows of medor-eval --sampler-seeds: a pair per (state, seed), a state's pairs averaged before
+    the statistics (its seeds are not independent states)."""
+    a = [_seeded("oracle", 0, 0, (0.2,)), _seeded("oracle", 0, 1000, (0.6,)),
+         _seeded("oracle", 1, 1, (0.5,)), _seeded("oracle", 1, 1001, (0.3,))]
+    b = [_seeded("oracle", 0, 1000, (0.2,)), _seeded("oracle", 0, 0, (0.4,)),  # another order
+         _seeded("oracle", 1, 1, (0.1,)), _seeded("oracle", 1, 2001, (0.9,))]  # 2001: A has no such episode
+    pairs = pair_rows(a, b, "oracle", "oracle")
+    assert [p.label for p in pairs] == ["A state 0", "A state 0, seed 1000", "A state 1"]
+    np.testing.assert_allclose([p.ni_b[0] for p in pairs], [0.4, 0.2, 0.1])  # matched by seed, not by order
+    (result,) = compare(pairs, resamples=999)
+    assert (result.states, result.pairs) == (2, 3)
+    # state 0: A (0.2 + 0.6) / 2 = 0.4 against (0.4 + 0.2) / 2 = 0.3; state 1: 0.5 against 0.1
+    np.testing.assert_allclose(result.mean_a, [0.45])
+    np.testing.assert_allclose(result.difference, [0.25])
+    assert (result.wins_a[0], result.wins_b[0]) == (2, 0)
+    assert "| Skirt | flattening | 2 (3 pairs) | 1 | 0.45 | 0.20 | +0.25 [+0.10, +0.40] |" in \
+        comparison_markdown([result], "new", "old")
+
+
+def test_run_pairs_of_other_seeds_on_the_same_states_average_per_garment(tmp_path, capsys):
+    """One run pair per --planner-param seed:=S on the same test states: a state's pairs from both
+    folder pairs are one state (told apart by garment seed)."""
+    runs = {}
+    for name, nis in (("a0", (0.2, 0.5)), ("a1", (0.6, 0.5)), ("b0", (0.4, 0.1)), ("b1", (0.2, 0.1))):
+        runs[name] = _write_run(tmp_path / name, [dict(_row("oracle", s, (ni,)), garment_seed=8_700_000 + s)
+                                                  for s, ni in enumerate(nis)])
+    assert main(["--a", str(runs["a0"]), str(runs["a1"]), "--b", str(runs["b0"]), str(runs["b1"]),
+                 "--out", str(tmp_path / "cmp")]) == 0
+    printed = capsys.readouterr().out
+    assert "| Skirt | flattening | 2 (4 pairs) | 1 | 0.45 | 0.20 | +0.25 [+0.10, +0.40] |" in printed
+    written = (tmp_path / "cmp" / "compare.md").read_text()
+    assert written.count("| Skirt | flattening | ") == 1 + 4  # every pair is listed

@@ -116,6 +116,57 @@ def test_a_killed_evaluation_resumes_without_losing_or_repeating_an_episode(smok
     assert [r["c_0"] for r in results(out)] == pytest.approx(saved_coverage_0(out)[:1] * 2, rel=1e-3)
 
 
+def test_more_sampler_seeds_run_only_the_episodes_missing_and_record_their_seed(smoke, tmp_path):
+    """--sampler-seeds 2 on the smoke run's folder: the smoke's episodes (seed 0, the state's index)
+    count as done, the seed-1000 ones run, and medor-compare pairs each seed with its own."""
+    from medor_bringup.compare import main as compare_main
+
+    out = tmp_path / "seeds"
+    shutil.copytree(smoke[0] / "test_states", out / "test_states")
+    shutil.copy(smoke[0] / "results.jsonl", out / "results.jsonl")
+    run = subprocess.run(eval_command(out, "--smoke", "--sampler-seeds", "2"), capture_output=True, text=True,
+                         timeout=900)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert "2 episodes to run (2 done before)" in run.stdout
+    rows = results(out)
+    assert sorted((r["method"], r.get("sampler_seed")) for r in rows) == [
+        ("oracle", 0), ("oracle", 1000), ("random", 0), ("random", 1000)]
+    assert len({r["c_0"] for r in rows}) == 1  # the same state under both seeds
+    for method in ("oracle", "random"):
+        assert (out / "episodes" / f"{method}-shirt-flattening-0-seed1000.png").stat().st_size > 5000
+    assert "| Shirt | Oracle (ground-truth mesh) |" in run.stdout and "| 1 (2 episodes) |" in run.stdout
+    assert compare_main(["--a", str(out), "--b", str(out), "--method-b", "random"]) == 0
+
+
+def test_sampler_seeds_are_planned_per_state_and_a_fixed_seed_gives_one(tmp_path):
+    from medor_bringup.evaluation import ResultsStore, plan_episodes
+
+    episodes = plan_episodes(["oracle"], ["Shirt"], ["flattening"], 2, sampler_seeds=3)
+    assert [(e.state, e.seed) for e in episodes] == [(0, 0), (0, 1000), (0, 2000), (1, 1), (1, 1001), (1, 2001)]
+    assert [e.seed for e in plan_episodes(["oracle"], ["Shirt"], ["flattening"], 2)] == [0, 1]  # as before
+    assert [e.seed for e in plan_episodes(["oracle"], ["Shirt"], ["flattening"], 2, fixed_seed=7)] == [7, 7]
+    with pytest.raises(ValueError, match="one sampler seed"):
+        plan_episodes(["oracle"], ["Shirt"], ["flattening"], 2, sampler_seeds=2, fixed_seed=7)
+    # rows from before the seed was recorded planned with the state's index: done for seed r = 0
+    store = ResultsStore(tmp_path / "results.jsonl")
+    store.append({"method": "oracle", "category": "Shirt", "task": "flattening", "state": 1, "ni": [0.1]})
+    store.append({"method": "oracle", "category": "Shirt", "task": "flattening", "state": 0, "ni": [0.1],
+                  "sampler_seed": 1000})
+    done = {e.key for e in episodes} & store.done()
+    assert done == {("oracle", "Shirt", "flattening", 1, 1), ("oracle", "Shirt", "flattening", 0, 1000)}
+
+
+def test_sampler_seeds_with_one_seed_for_every_state_are_refused(tmp_path, capsys):
+    from medor_bringup import eval as medor_eval
+
+    with pytest.raises(SystemExit) as exited:
+        medor_eval.main(["--out", str(tmp_path / "refused"), "--sampler-seeds", "2", "--planner-param", "seed:=5"])
+    assert exited.value.code == 2 and "--sampler-seeds 2 with --planner-param seed:=5" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        medor_eval.main(["--out", str(tmp_path / "refused"), "--sampler-seeds", "0"])
+    assert not (tmp_path / "refused").exists()
+
+
 def test_test_states_made_under_other_physics_are_refused_naming_the_file(smoke, tmp_path):
     out = tmp_path / "bent"
     shutil.copytree(smoke[0] / "test_states", out / "test_states")

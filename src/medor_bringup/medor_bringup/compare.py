@@ -2,9 +2,9 @@
 
 A choice between two set-ups (a model, a candidate count, a reward) rests on a few test states whose
 NI spreads by +-0.4, so the difference of two table means says little by itself. This pairs the
-episodes of run A with those of run B state by state (same category, task and state index, and the
-same start: C_0 and C_max, or D_0, equal), pools the pairs of several run pairs (e.g. one pair per
-test seed), and reports per (category, task):
+episodes of run A with those of run B state by state (same category, task, state index and sampler
+seed, and the same start: C_0 and C_max, or D_0, equal), pools the pairs of several run pairs (e.g.
+one pair per test seed), and reports per (category, task):
 
 after each number of actions:
 
@@ -14,6 +14,12 @@ after each number of actions:
   when the garment ends larger than its C_max pose);
 - how many states each side won, and the Wilcoxon signed-rank p-value (``scipy.stats.wilcoxon``)
   of the differences.
+
+A state planned under several sampler seeds (``medor-eval --sampler-seeds``, or one run pair per
+``--planner-param seed:=S`` on the same states) counts once: its pairs are averaged first (states
+are told apart by garment seed where the rows record it, else by run and index), and the
+statistics are over states, whose NI spreads more between states than between seeds; the table
+gives the pairs behind the states.
 
 Outputs: that table as Markdown on stdout; with ``--out`` also ``<out>/compare.md`` (the table, then
 every paired state's NI after each action, named by run and state) and a plot per category and task
@@ -40,7 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-from medor_bringup.evaluation import METHODS, ResultsStore
+from medor_bringup.evaluation import METHODS, ResultsStore, row_seed
 from medor_core.atomic import write_atomically
 
 #: The starts of two rows of one state agree to this (they are the same floats from the same file).
@@ -53,9 +59,11 @@ class PairedState:
 
     category: str
     task: str
-    label: str  # "<run of A> state <index>"
+    label: str  # "<run of A> state <index>[, seed <sampler seed>]"
     ni_a: np.ndarray
     ni_b: np.ndarray
+    state: tuple = ()  # which test state (garment seed, or run and index): pairs of one state are averaged
+    pairs: int = 1  # episode pairs behind this entry (``per_state``)
 
 
 @dataclass(frozen=True)
@@ -76,6 +84,7 @@ class Comparison:
     wins_a: np.ndarray  # states where A ended higher
     wins_b: np.ndarray
     wilcoxon_p: np.ndarray  # nan where every difference is 0 or there is one state
+    pairs: int = 0  # episode pairs behind the states (more than ``states`` under several sampler seeds)
 
 
 def _start(row: dict) -> tuple:
@@ -99,11 +108,11 @@ def pair_rows(rows_a: list[dict], rows_b: list[dict], method_a: str, method_b: s
     runs were made on different test states) unless ``same_start`` is False (pairing by index alone,
     ``--pair-by-index``), when it names different garment seeds (rows that record theirs), and when
     the two runs share no state."""
-    by_key_b = {(r["category"], r["task"], r["state"]): r for r in rows_b if r["method"] == method_b}
+    by_key_b = {(r["category"], r["task"], r["state"], row_seed(r)): r for r in rows_b if r["method"] == method_b}
     pairs = []
     for row in sorted((r for r in rows_a if r["method"] == method_a),
-                      key=lambda r: (r["category"], r["task"], r["state"])):
-        key = (row["category"], row["task"], row["state"])
+                      key=lambda r: (r["category"], r["task"], r["state"], row_seed(r))):
+        key = (row["category"], row["task"], row["state"], row_seed(row))
         other = by_key_b.get(key)
         if other is None:
             continue
@@ -120,8 +129,12 @@ def pair_rows(rows_a: list[dict], rows_b: list[dict], method_a: str, method_b: s
         if len(row["ni"]) < steps or len(other["ni"]) < steps:
             raise ValueError(f"{row['category']} {row['task']} state {row['state']}: fewer than {steps} actions "
                              f"in {run_a if len(row['ni']) < steps else run_b}")
-        pairs.append(PairedState(row["category"], row["task"], f"{run_a} state {row['state']}",
-                                 np.asarray(row["ni"][:steps], float), np.asarray(other["ni"][:steps], float)))
+        seed = row_seed(row)
+        label = f"{run_a} state {row['state']}" + ("" if seed == row["state"] else f", seed {seed}")
+        garment = row.get("garment_seed")
+        state = ("garment", int(garment)) if garment is not None else ("run", run_a, int(row["state"]))
+        pairs.append(PairedState(row["category"], row["task"], label, np.asarray(row["ni"][:steps], float),
+                                 np.asarray(other["ni"][:steps], float), state=(row["category"], row["task"], *state)))
     if not pairs:
         raise ValueError(f"{run_a} ({method_a}) and {run_b} ({method_b}) share no finished episode")
     return pairs
@@ -148,10 +161,32 @@ def _p_value(differences: np.ndarray) -> float:
     return float(wilcoxon(differences).pvalue)
 
 
-def compare(pairs: list[PairedState], resamples: int = 9999, seed: int = 0) -> list[Comparison]:
-    """One Comparison per (category, task) of ``pairs``, in their order of appearance."""
+def per_state(pairs: list[PairedState]) -> list[PairedState]:
+    """One entry per test state, in order of first appearance: the mean NI of its pairs (its sampler
+    seeds, from one run pair or several), labelled by the first with the count of seeds. A pair
+    without ``state`` is a state of its own."""
     groups: dict[tuple, list[PairedState]] = {}
-    for pair in pairs:
+    for number, pair in enumerate(pairs):
+        groups.setdefault(pair.state or ("pair", number), []).append(pair)
+    merged = []
+    for group in groups.values():
+        if len(group) == 1:
+            merged.append(group[0])
+            continue
+        steps = min(len(p.ni_a) for p in group)
+        first = group[0]
+        merged.append(PairedState(first.category, first.task, f"{first.label.split(', seed')[0]} ({len(group)} seeds)",
+                                  np.mean([p.ni_a[:steps] for p in group], axis=0),
+                                  np.mean([p.ni_b[:steps] for p in group], axis=0), state=first.state,
+                                  pairs=sum(p.pairs for p in group)))
+    return merged
+
+
+def compare(pairs: list[PairedState], resamples: int = 9999, seed: int = 0) -> list[Comparison]:
+    """One Comparison per (category, task) of ``pairs``, in their order of appearance; the pairs of
+    one state (its sampler seeds) are averaged first (``per_state``)."""
+    groups: dict[tuple, list[PairedState]] = {}
+    for pair in per_state(pairs):
         groups.setdefault((pair.category, pair.task), []).append(pair)
     comparisons = []
     for (category, task), group in groups.items():
@@ -168,7 +203,8 @@ def compare(pairs: list[PairedState], resamples: int = 9999, seed: int = 0) -> l
             capped_difference=capped.mean(axis=0), capped_low=capped_intervals[:, 0],
             capped_high=capped_intervals[:, 1], wins_a=(differences > 0).sum(axis=0),
             wins_b=(differences < 0).sum(axis=0),
-            wilcoxon_p=np.array([_p_value(differences[:, k]) for k in range(steps)])))
+            wilcoxon_p=np.array([_p_value(differences[:, k]) for k in range(steps)]),
+            pairs=sum(p.pairs for p in group)))
     return comparisons
 
 
@@ -191,7 +227,8 @@ def comparison_markdown(comparisons: list[Comparison], label_a: str, label_b: st
     for c in comparisons:
         for k in range(len(c.mean_a)):
             p_value = "-" if math.isnan(c.wilcoxon_p[k]) else f"{c.wilcoxon_p[k]:.2f}"
-            lines.append(f"| {c.category} | {c.task} | {c.states} | {k + 1} | {c.mean_a[k]:.2f} | {c.mean_b[k]:.2f} | "
+            states = f"{c.states}" if c.pairs in (0, c.states) else f"{c.states} ({c.pairs} pairs)"
+            lines.append(f"| {c.category} | {c.task} | {states} | {k + 1} | {c.mean_a[k]:.2f} | {c.mean_b[k]:.2f} | "
                          f"{_with_interval(c.difference[k], c.low[k], c.high[k])} | "
                          f"{_with_interval(c.capped_difference[k], c.capped_low[k], c.capped_high[k])} | "
                          f"{c.wins_a[k]} / {c.wins_b[k]} | {p_value} |")
@@ -280,8 +317,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         write_atomically(args.out / "compare.md", f"{text}\nPer state:\n\n{states_markdown(pairs, label_a, label_b)}")
+        states = per_state(pairs)
         for c in comparisons:
-            group = [p for p in pairs if (p.category, p.task) == (c.category, c.task)]
+            group = [p for p in states if (p.category, p.task) == (c.category, c.task)]
             plot_pairs(args.out / f"compare_{c.category.lower()}_{c.task}.png", group, label_a, label_b)
     return 0
 

@@ -17,7 +17,9 @@ every method on the very same states:
   ``--ceiling-candidates`` candidates, each run in a copy of the simulation from the current state).
 
 An episode: reset sim_node to the test state, wait for the mesh the method plans on to show the
-reset frame, start planner_node (seeded by the state), then after each finished decision read the
+reset frame, start planner_node (its sampler seeded by the state's index; with ``--sampler-seeds N``
+each state runs N episodes, seeded by the index + 1000 x r, r = 0 .. N - 1, since one state's NI
+moves with the seed alone by 0.17, standard deviation), then after each finished decision read the
 simulator's full mesh at the frame the result names and compute the task metric and NI; stop the
 planner after ``--actions`` (or early at NI >= 0.95 with ``--early-stop``, the reference code's
 rule; later columns repeat the last value). Each episode's line is appended to ``results.jsonl``
@@ -26,7 +28,8 @@ scoring, execution); a restart skips the episodes there. ``--workers N`` runs N 
 each on its own ROS domain, and makes the test states in N processes (the same states). Methods
 that need a perception model the category lacks are reported as missing. Outputs:
 ``results.jsonl``, ``table.md`` (the paper's layout, its numbers beside ours), ``ni_<category>.png``,
-``episodes/<method>-<category>-<task>-<state>.png`` (depth strips).
+``episodes/<method>-<category>-<task>-<state>[-seed<S>].png`` (depth strips; the seed named where it is not
+the state's index).
 ``--smoke``: one Shirt flattening state, one action, Random and Oracle, XPBD and small settings.
 Without ``--model``, ``--candidates`` and ``--category-*`` the planner runs its shipped
 per-category tables (planner.yaml's ``flattening_models``: shipped ``Shirt=mujoco:40:area``,
@@ -66,6 +69,7 @@ from medor_bringup.evaluation import (
     ResultsStore,
     normalized_improvement,
     plan_episodes,
+    sampler_seeds_of,
     plot_ni,
     table_markdown,
     timing_markdown,
@@ -432,7 +436,7 @@ def run_episode(watcher: Watcher, graph: Graph, episode: Episode, state, out: Pa
     c_max = float(state.coverage_max) if episode.task == "flattening" else None
     check_start_coverage(c_0, state, episode.state)
     watcher.decisions.clear()
-    graph.start_planner(seed=episode.state)
+    graph.start_planner(seed=episode.seed)
     metrics, nis, outcomes, timings, stamps = [], [], [], [], [reset_stamp]
     early = False
     try:
@@ -465,14 +469,18 @@ def run_episode(watcher: Watcher, graph: Graph, episode: Episode, state, out: Pa
         frames = [codecs.depth_from_image_msg(watcher.images[s], watcher.info) for s in stamps if s in watcher.images]
         actions = [d.action for d in watcher.decisions if d.state.is_final][: len(frames) - 1]
         titles = ["start"] + [f"after {k + 1}: NI {ni:+.2f}" for k, ni in enumerate(nis[: len(frames) - 1])]
-        strip = out / "episodes" / f"{episode.method}-{episode.category.lower()}-{episode.task}-{episode.state}.png"
+        seeded = "" if episode.seed == episode.state else f"-seed{episode.seed}"
+        name = f"{episode.method}-{episode.category.lower()}-{episode.task}-{episode.state}{seeded}.png"
+        strip = out / "episodes" / name
         strip.parent.mkdir(parents=True, exist_ok=True)
         write_depth_strip(strip, frames, actions, titles, f"{METHOD_LABELS[episode.method]}: {episode.category} "
-                                                          f"{episode.task}, test state {episode.state}")
+                                                          f"{episode.task}, test state {episode.state}"
+                                                          + (f", sampler seed {episode.seed}" if seeded else ""))
     return EpisodeResult(method=episode.method, category=episode.category, task=episode.task, state=episode.state,
                          metric=[float(m) for m in metrics], ni=[float(n) for n in nis], c_0=c_0, c_max=c_max, d_0=d_0,
                          outcomes=outcomes, timings=timings, seconds=time.monotonic() - begin, early_stop=early,
-                         planned_with=graph.planned_with, garment_seed=int(state.garment_seed))
+                         planned_with=graph.planned_with, garment_seed=int(state.garment_seed),
+                         sampler_seed=episode.seed)
 
 
 def run_worker(out: Path, episodes: list[Episode], settings: EvalSettings, progress: bool = True) -> None:
@@ -498,7 +506,7 @@ def run_worker(out: Path, episodes: list[Episode], settings: EvalSettings, progr
             try:
                 watcher.wait(lambda: watcher.reset.service_is_ready(), "sim_node", settings.timeout_s, graph.nodes)
                 for episode in group:
-                    bar.set_description(f"{method} {category} {task} {episode.state}")
+                    bar.set_description(f"{method} {category} {task} {episode.state} seed {episode.seed}")
                     result = run_episode(watcher, graph, episode, states[episode.state], out)
                     store.append(result.to_json())
                     bar.update(1)
@@ -517,7 +525,8 @@ def write_outputs(out: Path, actions: int, missing: dict, bending_stiffness: flo
     physics = f" Simulator: MuJoCo bending springs of {bending_stiffness:g} N/m" + \
         (f", linear bending of {bending_rigidity:g} N m." if bending_rigidity else ".")
     table = table_markdown(rows, actions, missing, header="# medor-eval: normalized improvement (NI), mean ± std "
-                                                          "over the test states; [the paper's Table 1]" + physics)
+                                                          "over the episodes (the test states, each under its "
+                                                          "sampler seeds); [the paper's Table 1]" + physics)
     table += "\n## Seconds (mean per episode and per decision)\n\n" + timing_markdown(rows)
     write_atomically(out / "table.md", table)
     for category in sorted({r["category"] for r in rows}):
@@ -535,6 +544,9 @@ def main(argv: list[str] | None = None) -> int:
                         choices=("flattening", "canonicalization"))
     parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     parser.add_argument("--states", type=int, default=10, help="test states per category and task")
+    parser.add_argument("--sampler-seeds", type=positive_int, default=1, metavar="N",
+                        help="episodes per state, planner_node seeded by the state's index + 1000 x r, r < N "
+                             "(one state's NI moves with the seed alone; medor-compare averages a state's seeds)")
     parser.add_argument("--test-seed", type=int, default=TEST_SEED)
     parser.add_argument("--workers", type=int, default=1,
                         help="graphs run in parallel, and processes making the test states")
@@ -591,6 +603,11 @@ def main(argv: list[str] | None = None) -> int:
                             planner_params=parse_node_params(args.planner_param, parser, "--planner-param"))
     check_mujoco_candidates(settings, args.categories, parser)
     check_planner_params(settings, args.tasks, parser)
+    fixed_seed = settings.planner_params.get("seed")
+    try:
+        sampler_seeds_of(0, args.sampler_seeds, None if fixed_seed is None else int(fixed_seed))
+    except ValueError as error:
+        parser.error(f"--sampler-seeds {args.sampler_seeds} with --planner-param seed:={fixed_seed}: {error}")
     from rclpy.executors import ExternalShutdownException  # SIGTERM's end of a spin (SIGINT: KeyboardInterrupt)
 
     from medor_core.types import PlanningRefusedError
@@ -622,7 +639,8 @@ def main(argv: list[str] | None = None) -> int:
     for (category, task, method), why in sorted(missing.items()):
         print(f"medor-eval: {METHOD_LABELS[method]} on {category} {task}: missing ({why})", flush=True)
     done = ResultsStore(args.out / "results.jsonl").done()
-    todo = [e for e in plan_episodes(args.methods, args.categories, args.tasks, args.states)
+    todo = [e for e in plan_episodes(args.methods, args.categories, args.tasks, args.states, args.sampler_seeds,
+                                     None if fixed_seed is None else int(fixed_seed))
             if e.key not in done and (e.category, e.task, e.method) not in missing]
     print(f"medor-eval: {len(todo)} episodes to run ({len(done)} done before) with {args.workers} worker(s)",
           flush=True)

@@ -1,10 +1,13 @@
 """The evaluation's pure core: which episodes to run, the results file, the table and the plots.
 
-An episode is (method, category, task, test-state index). ``results.jsonl`` holds one JSON line per
+An episode is (method, category, task, test-state index, sampler seed): planner_node's candidates
+are drawn from its ``seed``, the state's index unless an episode asks for another
+(``sampler_seeds``: the index + ``SAMPLER_SEED_STRIDE`` x r for r = 0 .. N - 1), because one
+state's NI moves by 0.17 (standard deviation) with the seed alone. ``results.jsonl`` holds one JSON line per
 finished episode, appended under an exclusive lock and flushed to disk, so parallel workers and a
 killed run lose nothing and a restart skips what is there. ``table.md`` lays the results out as
 the paper's Table 1 (normalized improvement after 1, 2, 3 pick-and-places, mean +- std over the
-test states) with the paper's numbers beside ours; ``ni_<category>.png`` plots NI against the
+episodes: the test states under their sampler seeds) with the paper's numbers beside ours; ``ni_<category>.png`` plots NI against the
 number of actions per method.
 
 Normalized improvement (paper, reference code): flattening NI = (C_t - C_0) / (C_max - C_0) with
@@ -66,24 +69,52 @@ PAPER = {
 }
 
 
+#: Sampler seeds of one state: its index + this x r (r = 0 .. sampler_seeds - 1); r = 0 is the seed
+#: every earlier run planned with.
+SAMPLER_SEED_STRIDE = 1000
+
+
 @dataclass(frozen=True)
 class Episode:
     method: str
     category: str
     task: str
     state: int
+    sampler_seed: int | None = None  # planner_node's seed; None: the state's index
+
+    @property
+    def seed(self) -> int:
+        return self.state if self.sampler_seed is None else self.sampler_seed
 
     @property
     def key(self) -> tuple:
-        return (self.method, self.category, self.task, self.state)
+        return (self.method, self.category, self.task, self.state, self.seed)
 
 
-def plan_episodes(methods, categories, tasks, states: int) -> list[Episode]:
-    """Every (method, category, task, state), grouped so that one graph serves a (category, task, method)."""
+def sampler_seeds_of(state: int, count: int, fixed: int | None = None) -> list[int]:
+    """The ``count`` sampler seeds of test state ``state``, or [``fixed``] (one seed given for every state)."""
+    if fixed is not None:
+        if count != 1:
+            raise ValueError(f"one sampler seed ({fixed}) for every state cannot give {count} seeds a state")
+        return [fixed]
+    return [state + SAMPLER_SEED_STRIDE * r for r in range(count)]
+
+
+def plan_episodes(methods, categories, tasks, states: int, sampler_seeds: int = 1,
+                  fixed_seed: int | None = None) -> list[Episode]:
+    """Every (method, category, task, state, sampler seed), grouped so that one graph serves a
+    (category, task, method); ``sampler_seeds`` seeds a state (``sampler_seeds_of``)."""
     for method in methods:
         if method not in METHODS:
             raise ValueError(f"method {method!r} is not one of {METHODS}")
-    return [Episode(m, c, t, s) for c in categories for t in tasks for m in methods for s in range(states)]
+    return [Episode(m, c, t, s, seed) for c in categories for t in tasks for m in methods for s in range(states)
+            for seed in sampler_seeds_of(s, sampler_seeds, fixed_seed)]
+
+
+def row_seed(row: dict) -> int:
+    """The sampler seed a results row planned with (rows from before it was recorded: the state's index)."""
+    seed = row.get("sampler_seed")
+    return int(row["state"]) if seed is None else int(seed)
 
 
 def normalized_improvement(task: str, metric: float, c_0: float = math.nan, c_max: float = math.nan,
@@ -115,7 +146,7 @@ class ResultsStore:
         return rows
 
     def done(self) -> set[tuple]:
-        return {(r["method"], r["category"], r["task"], r["state"]) for r in self.read()}
+        return {(r["method"], r["category"], r["task"], r["state"], row_seed(r)) for r in self.read()}
 
     def append(self, row: dict) -> None:
         line = json.dumps(row) + "\n"
@@ -143,6 +174,14 @@ def summarise(rows: list[dict], actions: int) -> dict[tuple, list[tuple[float, f
                             len(at_k)))
         summary[key] = columns
     return summary
+
+
+def _states_cell(rows: list[dict], category: str, task: str, method: str) -> str:
+    """The states of one table row: their count, and the episodes where states ran under several sampler seeds."""
+    keys = [(r["state"], row_seed(r)) for r in rows
+            if (r["category"], r["task"], r["method"]) == (category, task, method)]
+    states = len({state for state, _ in keys})
+    return str(states) if len(keys) == states else f"{states} ({len(keys)} episodes)"
 
 
 def _cell(mean: float, std: float) -> str:
@@ -179,11 +218,10 @@ def table_markdown(rows: list[dict], actions: int = 3, missing: dict[tuple, str]
                     paper = PAPER.get(key)
                     cells.append(ours + (f" [{paper[k][0]:.2f} ± {paper[k][1]:.2f}]" if paper and k < 3 else ""))
             if present:
-                counts = [summary[(category, t, method)][0][2] if (category, t, method) in summary else 0
-                          for t in tasks]
-                run = {c for c in counts if c}
-                # one number, or flattening / canonicalization where a row is still running or was cut short
-                states = str(run.pop()) if len(run) == 1 else " / ".join(map(str, counts)) if run else "0"
+                counts = [_states_cell(rows, category, t, method) for t in tasks]
+                run = {c for c in counts if c != "0"}
+                # one entry, or flattening / canonicalization where a row is still running or was cut short
+                states = run.pop() if len(run) == 1 else " / ".join(counts) if run else "0"
                 lines.append(f"| {category} | {METHOD_LABELS[method]} | " + " | ".join(cells) + f" | {states} |")
     return "\n".join(lines) + "\n"
 
@@ -273,6 +311,7 @@ class EpisodeResult:
     early_stop: bool = False
     planned_with: str = ""  # the planner's dynamics model, candidates and reward, e.g. "mujoco, 40, area"
     garment_seed: int | None = None  # the test state's (test seed * 100 000 + its index); None in older rows
+    sampler_seed: int | None = None  # planner_node's seed; None in older rows (the state's index)
 
     def to_json(self) -> dict:
         return asdict(self)
