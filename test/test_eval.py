@@ -116,26 +116,45 @@ def test_a_killed_evaluation_resumes_without_losing_or_repeating_an_episode(smok
     assert [r["c_0"] for r in results(out)] == pytest.approx(saved_coverage_0(out)[:1] * 2, rel=1e-3)
 
 
-def test_more_sampler_seeds_run_only_the_episodes_missing_and_record_their_seed(smoke, tmp_path):
-    """--sampler-seeds 2 on the smoke run's folder: the smoke's episodes (seed 0, the state's index)
-    count as done, the seed-1000 ones run, and medor-compare pairs each seed with its own."""
+def test_more_sampler_seeds_run_only_the_episodes_missing_on_two_graphs_and_record_their_seed(smoke, tmp_path,
+                                                                                               capsys):
+    """--sampler-seeds 3 on the smoke run's folder: its Oracle episode (seed 0, the state's index)
+    counts as done; the seed-1000 and seed-2000 ones run, one on each worker's graph (one group cut
+    in two); medor-compare averages the state's three pairs."""
     from medor_bringup.compare import main as compare_main
 
     out = tmp_path / "seeds"
     shutil.copytree(smoke[0] / "test_states", out / "test_states")
     shutil.copy(smoke[0] / "results.jsonl", out / "results.jsonl")
-    run = subprocess.run(eval_command(out, "--smoke", "--sampler-seeds", "2"), capture_output=True, text=True,
-                         timeout=900)
+    run = subprocess.run(eval_command(out, *SMALL, "--methods", "oracle", "--states", "1", "--sampler-seeds", "3",
+                                      "--workers", "2"), capture_output=True, text=True, timeout=900)
     assert run.returncode == 0, run.stdout + run.stderr
     assert "2 episodes to run (2 done before)" in run.stdout
+    assert "worker 1 on ROS domain" in run.stdout and "worker 2 on ROS domain" in run.stdout
     rows = results(out)
     assert sorted((r["method"], r.get("sampler_seed")) for r in rows) == [
-        ("oracle", 0), ("oracle", 1000), ("random", 0), ("random", 1000)]
-    assert len({r["c_0"] for r in rows}) == 1  # the same state under both seeds
-    for method in ("oracle", "random"):
-        assert (out / "episodes" / f"{method}-shirt-flattening-0-seed1000.png").stat().st_size > 5000
-    assert "| Shirt | Oracle (ground-truth mesh) |" in run.stdout and "| 1 (2 episodes) |" in run.stdout
-    assert compare_main(["--a", str(out), "--b", str(out), "--method-b", "random"]) == 0
+        ("oracle", 0), ("oracle", 1000), ("oracle", 2000), ("random", 0)]
+    assert len({r["c_0"] for r in rows}) == 1  # the same state under every seed
+    for seed in (1000, 2000):
+        assert (out / "episodes" / f"oracle-shirt-flattening-0-seed{seed}.png").stat().st_size > 5000
+    assert "| Shirt | Oracle (ground-truth mesh) |" in run.stdout and "| 1 (3 episodes) |" in run.stdout
+    capsys.readouterr()
+    assert compare_main(["--a", str(out), "--b", str(out)]) == 0
+    assert "| Shirt | flattening | 1 (3 pairs) | 1 |" in capsys.readouterr().out
+
+
+def test_episodes_are_shared_by_group_and_one_large_group_between_graphs():
+    from medor_bringup.evaluation import plan_episodes, share_episodes
+
+    one_group = plan_episodes(["oracle"], ["Jumpsuit"], ["flattening"], 8, sampler_seeds=3)
+    shares = share_episodes(one_group, 2)
+    assert [len(s) for s in shares] == [12, 12] and shares[0] + shares[1] == one_group  # halves, in order
+    assert [len(s) for s in share_episodes(one_group, 3)] == [12, 6, 6]
+    groups = plan_episodes(["random", "oracle"], ["Shirt", "Trousers"], ["flattening"], 2)
+    shares = share_episodes(groups, 2)  # 4 groups of 2: whole groups, 2 each
+    assert [len(s) for s in shares] == [4, 4]
+    assert all(len({(e.category, e.method) for e in s}) == 2 for s in shares)
+    assert share_episodes(one_group[:1], 2) == [one_group[:1]] and share_episodes([], 2) == []
 
 
 def test_sampler_seeds_are_planned_per_state_and_a_fixed_seed_gives_one(tmp_path):

@@ -25,7 +25,8 @@ planner after ``--actions`` (or early at NI >= 0.95 with ``--early-stop``, the r
 rule; later columns repeat the last value). Each episode's line is appended to ``results.jsonl``
 (locked, fsynced) with the per-decision timings (perception, fine-tuning, sampling, rollouts,
 scoring, execution); a restart skips the episodes there. ``--workers N`` runs N graphs in parallel,
-each on its own ROS domain, and makes the test states in N processes (the same states). Methods
+each on its own ROS domain (with fewer (category, task, method) groups than workers, the largest
+are cut between graphs), and makes the test states in N processes (the same states). Methods
 that need a perception model the category lacks are reported as missing. Outputs:
 ``results.jsonl``, ``table.md`` (the paper's layout, its numbers beside ours), ``ni_<category>.png``,
 ``episodes/<method>-<category>-<task>-<state>[-seed<S>].png`` (depth strips; the seed named where it is not
@@ -70,6 +71,7 @@ from medor_bringup.evaluation import (
     normalized_improvement,
     plan_episodes,
     sampler_seeds_of,
+    share_episodes,
     plot_ni,
     table_markdown,
     timing_markdown,
@@ -700,15 +702,9 @@ def preferred_domain() -> int:
 
 
 def run_in_workers(args, todo: list[Episode], settings: EvalSettings) -> None:
-    """Split the episodes by graph group over ``--workers`` processes, each on its own ROS domain."""
-    groups: dict[tuple, list[Episode]] = {}
-    for episode in todo:
-        groups.setdefault((episode.category, episode.task, episode.method), []).append(episode)
-    shares: list[list[Episode]] = [[] for _ in range(args.workers)]
-    for i, group in enumerate(sorted(groups.values(), key=len, reverse=True)):
-        min(shares, key=len).extend(group)
+    """Split the episodes over ``--workers`` processes (``share_episodes``), each on its own ROS domain."""
     processes = []
-    for w, share in enumerate(s for s in shares if s):
+    for w, share in enumerate(share_episodes(todo, args.workers)):
         spec = Path(tempfile.mkstemp(prefix="medor-eval-worker-", suffix=".json")[1])
         spec.write_text(json.dumps({"episodes": [vars(e) for e in share], "settings": asdict(settings)}))
         domain = claim_domain(preferred_domain() + w)  # held by this process until the workers end

@@ -111,6 +111,29 @@ def plan_episodes(methods, categories, tasks, states: int, sampler_seeds: int = 
             for seed in sampler_seeds_of(s, sampler_seeds, fixed_seed)]
 
 
+def share_episodes(episodes: list[Episode], workers: int) -> list[list[Episode]]:
+    """``episodes`` over at most ``workers`` processes, each running a graph per (category, task,
+    method) of its share. Whole groups while there are as many groups as workers; with fewer, the
+    largest group is cut in halves (in order) until there are ``workers`` pieces, each then starting a
+    graph of its own: seconds of start-up against the minutes of each episode, and one group
+    (one category and method under ``--sampler-seeds``) no longer runs on one core of two."""
+    groups: dict[tuple, list[Episode]] = {}
+    for episode in episodes:
+        groups.setdefault((episode.category, episode.task, episode.method), []).append(episode)
+    pieces = list(groups.values())
+    while pieces and len(pieces) < workers:
+        largest = max(range(len(pieces)), key=lambda i: len(pieces[i]))
+        if len(pieces[largest]) < 2:
+            break
+        piece = pieces.pop(largest)
+        half = (len(piece) + 1) // 2
+        pieces += [piece[:half], piece[half:]]
+    shares: list[list[Episode]] = [[] for _ in range(workers)]
+    for piece in sorted(pieces, key=len, reverse=True):
+        min(shares, key=len).extend(piece)
+    return [share for share in shares if share]
+
+
 def row_seed(row: dict) -> int:
     """The sampler seed a results row planned with (rows from before it was recorded: the state's index)."""
     seed = row.get("sampler_seed")
