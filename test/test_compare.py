@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from medor_bringup.compare import compare, comparison_markdown, main, pair_rows
+from medor_bringup.compare import compare, comparison_markdown, main, pair_rows, seed_rounds
 
 
 def _row(method, state, ni, category="Skirt", task="flattening", c_0=0.03, c_max=0.07):
@@ -142,6 +142,10 @@ def test_sampler_seeds_pair_by_seed_and_count_a_state_once():
     assert (result.wins_a[0], result.wins_b[0]) == (2, 0)
     assert "| Skirt | flattening | 2 (3 pairs) | 1 | 0.45 | 0.20 | +0.25 [+0.10, +0.40] |" in \
         comparison_markdown([result], "new", "old")
+    # by seed round: the first seed of each state, then the second (state 1 has none)
+    rounds = seed_rounds(pairs)
+    assert [[p.label for p in r] for r in rounds] == [["A state 0", "A state 1"], ["A state 0, seed 1000"]]
+    assert seed_rounds(pairs[:1]) == [pairs[:1]] and seed_rounds([]) == []
 
 
 def test_run_pairs_of_other_seeds_on_the_same_states_average_per_garment(tmp_path, capsys):
@@ -155,5 +159,9 @@ def test_run_pairs_of_other_seeds_on_the_same_states_average_per_garment(tmp_pat
                  "--out", str(tmp_path / "cmp")]) == 0
     printed = capsys.readouterr().out
     assert "| Skirt | flattening | 2 (4 pairs) | 1 | 0.45 | 0.20 | +0.25 [+0.10, +0.40] |" in printed
+    # each run pair is a seed round: round 1 alone differs by -0.2 and +0.4, round 2 by +0.4 and +0.4
+    assert "| Skirt | flattening | 1 | 2 | 0.35 | 0.25 | +0.10 [-0.20, +0.40] | 1 / 1 |" in printed
+    assert "| Skirt | flattening | 2 | 2 | 0.55 | 0.15 | +0.40 [+0.40, +0.40] | 2 / 0 |" in printed
     written = (tmp_path / "cmp" / "compare.md").read_text()
-    assert written.count("| Skirt | flattening | ") == 1 + 4  # every pair is listed
+    assert written.count("| Skirt | flattening | ") == 1 + 2 + 4  # the table, the rounds, every pair
+    assert (tmp_path / "cmp" / "compare_skirt_flattening_rounds.png").stat().st_size > 0

@@ -161,15 +161,20 @@ def _p_value(differences: np.ndarray) -> float:
     return float(wilcoxon(differences).pvalue)
 
 
+def _by_state(pairs: list[PairedState]) -> list[list[PairedState]]:
+    """The pairs of each test state, states in order of first appearance (a pair without ``state`` alone)."""
+    groups: dict[tuple, list[PairedState]] = {}
+    for number, pair in enumerate(pairs):
+        groups.setdefault(pair.state or ("pair", number), []).append(pair)
+    return list(groups.values())
+
+
 def per_state(pairs: list[PairedState]) -> list[PairedState]:
     """One entry per test state, in order of first appearance: the mean NI of its pairs (its sampler
     seeds, from one run pair or several), labelled by the first with the count of seeds. A pair
     without ``state`` is a state of its own."""
-    groups: dict[tuple, list[PairedState]] = {}
-    for number, pair in enumerate(pairs):
-        groups.setdefault(pair.state or ("pair", number), []).append(pair)
     merged = []
-    for group in groups.values():
+    for group in _by_state(pairs):
         if len(group) == 1:
             merged.append(group[0])
             continue
@@ -180,6 +185,14 @@ def per_state(pairs: list[PairedState]) -> list[PairedState]:
                                   np.mean([p.ni_b[:steps] for p in group], axis=0), state=first.state,
                                   pairs=sum(p.pairs for p in group)))
     return merged
+
+
+def seed_rounds(pairs: list[PairedState]) -> list[list[PairedState]]:
+    """The pairs by seed round: round k holds every state's k-th pair in the order paired (by sampler
+    seed within a run pair, then run pair after run pair), for the states that have one. A single
+    round where no state has two pairs. Each round is what a run with one seed a state would have seen."""
+    groups = _by_state(pairs)
+    return [[group[k] for group in groups if len(group) > k] for k in range(max((len(g) for g in groups), default=0))]
 
 
 def compare(pairs: list[PairedState], resamples: int = 9999, seed: int = 0) -> list[Comparison]:
@@ -235,6 +248,45 @@ def comparison_markdown(comparisons: list[Comparison], label_a: str, label_b: st
     return "\n".join(lines) + "\n"
 
 
+def rounds_markdown(rounds: list[list[Comparison]], label_a: str, label_b: str) -> str:
+    """Each seed round's comparison after the last action, beside the states' mean over all seeds:
+    how far one seed a state alone would have strayed. ``rounds``: ``compare`` of each ``seed_rounds``."""
+    lines = ["Each seed round alone (round k: every state's k-th sampler seed), after the last action:", "",
+             f"| category | task | round | states | A ({label_a}) | B ({label_b}) | A - B [95%] | states won A / B |",
+             "|---|---|---|---|---|---|---|---|"]
+    for number, comparisons in enumerate(rounds, 1):
+        for c in comparisons:
+            lines.append(f"| {c.category} | {c.task} | {number} | {c.states} | {c.mean_a[-1]:.2f} | "
+                         f"{c.mean_b[-1]:.2f} | {_with_interval(c.difference[-1], c.low[-1], c.high[-1])} | "
+                         f"{c.wins_a[-1]} / {c.wins_b[-1]} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_rounds(path: str | Path, rounds: list[Comparison], pooled: Comparison, label_a: str, label_b: str) -> None:
+    """The mean difference after the last action with its 95% interval for each seed round and for
+    the per-state means over all seeds (one category and task; written atomically)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [(f"seed round {k}", c) for k, c in enumerate(rounds, 1)] + [("every seed (per-state mean)", pooled)]
+    fig, ax = plt.subplots(figsize=(6.0, 0.5 * len(rows) + 1.4))
+    for y, (name, c) in enumerate(reversed(rows)):
+        mean, low, high = c.difference[-1], c.low[-1], c.high[-1]
+        ax.errorbar(mean, y, xerr=None if math.isnan(low) else [[mean - low], [high - mean]], fmt="o", capsize=4,
+                    color="black" if name.startswith("every") else "tab:blue")
+    ax.axvline(0, color="grey", lw=0.8)
+    ax.set_yticks(range(len(rows)), [name for name, _ in reversed(rows)])
+    ax.set(xlabel=f"NI after {len(pooled.difference)}: {label_a} - {label_b}, 95% interval over states",
+           title=f"{pooled.category} {pooled.task}: {pooled.states} states, {pooled.pairs} pairs")
+    fig.tight_layout()
+    tmp = Path(path).with_name(f".{Path(path).name}.tmp.png")
+    fig.savefig(tmp, dpi=100)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
 def states_markdown(pairs: list[PairedState], label_a: str, label_b: str) -> str:
     """Every paired state's NI after each action, A and B, and A - B after the last: the rows behind
     the comparison table (``PairedState.label`` names the run and state)."""
@@ -248,7 +300,7 @@ def states_markdown(pairs: list[PairedState], label_a: str, label_b: str) -> str
 
 def plot_pairs(path: str | Path, group: list[PairedState], label_a: str, label_b: str) -> None:
     """Every state's NI after the last action, A against B, with the diagonal (written atomically).
-    ``group``: the pairs of one (category, task)."""
+    ``group``: the pairs of one (category, task), or its per-state means (``per_state``)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -262,7 +314,9 @@ def plot_pairs(path: str | Path, group: list[PairedState], label_a: str, label_b
     ax.plot([low, high], [low, high], color="grey", lw=0.8)
     ax.scatter(b, a, s=24)
     ax.set(xlim=(low, high), ylim=(low, high), xlabel=f"B: {label_b}", ylabel=f"A: {label_a}",
-           title=f"{category} {task}: NI after {len(group[0].ni_a)}, {len(group)} states")
+           title=f"{category} {task}: NI after {len(group[0].ni_a)}, {len(group)} states"
+                 + (f"\n(each its mean over its seeds; {sum(p.pairs for p in group)} pairs)"
+                    if any(p.pairs > 1 for p in group) else ""))
     ax.set_aspect("equal")
     fig.tight_layout()
     tmp = Path(path).with_name(f".{Path(path).name}.tmp.png")
@@ -313,6 +367,10 @@ def main(argv: list[str] | None = None) -> int:
     label_a, label_b = args.labels
     comparisons = compare(pairs, args.resamples)
     text = comparison_markdown(comparisons, label_a, label_b, by_index=args.pair_by_index)
+    rounds = seed_rounds(pairs)
+    by_round = [compare(r, args.resamples) for r in rounds] if len(rounds) > 1 else []
+    if by_round:
+        text += "\n" + rounds_markdown(by_round, label_a, label_b)
     print(text, end="")
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
@@ -321,6 +379,10 @@ def main(argv: list[str] | None = None) -> int:
         for c in comparisons:
             group = [p for p in states if (p.category, p.task) == (c.category, c.task)]
             plot_pairs(args.out / f"compare_{c.category.lower()}_{c.task}.png", group, label_a, label_b)
+            if by_round:
+                mine = [r for comparisons_k in by_round for r in comparisons_k
+                        if (r.category, r.task) == (c.category, c.task)]
+                plot_rounds(args.out / f"compare_{c.category.lower()}_{c.task}_rounds.png", mine, c, label_a, label_b)
     return 0
 
 
