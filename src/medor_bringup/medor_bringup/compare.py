@@ -19,7 +19,9 @@ A state planned under several sampler seeds (``medor-eval --sampler-seeds``, or 
 ``--planner-param seed:=S`` on the same states) counts once: its pairs are averaged first (states
 are told apart by garment seed where the rows record it, else by run and index), and the
 statistics are over states, whose NI spreads more between states than between seeds; the table
-gives the pairs behind the states.
+gives the pairs behind the states. A second table (and ``compare_<category>_<task>_rounds.png``)
+shows each seed round alone: round k compares every state's k-th seed, which is what a run with
+one seed a state would have reported.
 
 Outputs: that table as Markdown on stdout; with ``--out`` also ``<out>/compare.md`` (the table, then
 every paired state's NI after each action, named by run and state) and a plot per category and task
