@@ -68,6 +68,7 @@ from medor_bringup.evaluation import (
     Episode,
     EpisodeResult,
     ResultsStore,
+    by_graph,
     normalized_improvement,
     plan_episodes,
     sampler_seeds_of,
@@ -499,10 +500,7 @@ def run_worker(out: Path, episodes: list[Episode], settings: EvalSettings, progr
     watcher = Watcher()
     bar = tqdm(total=len(episodes), unit="episode", disable=not progress)
     try:
-        groups: dict[tuple, list[Episode]] = {}
-        for episode in episodes:
-            groups.setdefault((episode.category, episode.task, episode.method), []).append(episode)
-        for (category, task, method), group in groups.items():
+        for (category, task, method), group in by_graph(episodes).items():
             states = load_test_states(test_state_file(out, category, task))
             graph = Graph(out, category, task, method, settings, log_dir)
             try:
@@ -605,9 +603,10 @@ def main(argv: list[str] | None = None) -> int:
                             planner_params=parse_node_params(args.planner_param, parser, "--planner-param"))
     check_mujoco_candidates(settings, args.categories, parser)
     check_planner_params(settings, args.tasks, parser)
-    fixed_seed = settings.planner_params.get("seed")
+    fixed_seed = settings.planner_params.get("seed")  # one seed for every state (checked an int above)
+    fixed_seed = None if fixed_seed is None else int(fixed_seed)
     try:
-        sampler_seeds_of(0, args.sampler_seeds, None if fixed_seed is None else int(fixed_seed))
+        sampler_seeds_of(0, args.sampler_seeds, fixed_seed)
     except ValueError as error:
         parser.error(f"--sampler-seeds {args.sampler_seeds} with --planner-param seed:={fixed_seed}: {error}")
     from rclpy.executors import ExternalShutdownException  # SIGTERM's end of a spin (SIGINT: KeyboardInterrupt)
@@ -642,7 +641,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"medor-eval: {METHOD_LABELS[method]} on {category} {task}: missing ({why})", flush=True)
     done = ResultsStore(args.out / "results.jsonl").done()
     todo = [e for e in plan_episodes(args.methods, args.categories, args.tasks, args.states, args.sampler_seeds,
-                                     None if fixed_seed is None else int(fixed_seed))
+                                     fixed_seed)
             if e.key not in done and (e.category, e.task, e.method) not in missing]
     print(f"medor-eval: {len(todo)} episodes to run ({len(done)} done before) with {args.workers} worker(s)",
           flush=True)

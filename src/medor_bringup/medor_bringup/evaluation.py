@@ -3,12 +3,12 @@
 An episode is (method, category, task, test-state index, sampler seed): planner_node's candidates
 are drawn from its ``seed``, the state's index unless an episode asks for another
 (``sampler_seeds``: the index + ``SAMPLER_SEED_STRIDE`` x r for r = 0 .. N - 1), because one
-state's NI moves by 0.17 (standard deviation) with the seed alone. ``results.jsonl`` holds one JSON line per
-finished episode, appended under an exclusive lock and flushed to disk, so parallel workers and a
-killed run lose nothing and a restart skips what is there. ``table.md`` lays the results out as
-the paper's Table 1 (normalized improvement after 1, 2, 3 pick-and-places, mean +- std over the
-episodes: the test states under their sampler seeds) with the paper's numbers beside ours; ``ni_<category>.png`` plots NI against the
-number of actions per method.
+state's NI moves by 0.17 (standard deviation) with the seed alone. ``results.jsonl`` holds one JSON
+line per finished episode, appended under an exclusive lock and flushed to disk, so parallel
+workers and a killed run lose nothing and a restart skips what is there. ``table.md`` lays the
+results out as the paper's Table 1 (normalized improvement after 1, 2, 3 pick-and-places, mean +-
+std over the episodes: the test states under their sampler seeds) with the paper's numbers beside
+ours; ``ni_<category>.png`` plots NI against the number of actions per method.
 
 Normalized improvement (paper, reference code): flattening NI = (C_t - C_0) / (C_max - C_0) with
 C the table area the simulator's mesh covers seen from above (``medor_core.metrics.projected_area``);
@@ -111,16 +111,21 @@ def plan_episodes(methods, categories, tasks, states: int, sampler_seeds: int = 
             for seed in sampler_seeds_of(s, sampler_seeds, fixed_seed)]
 
 
+def by_graph(episodes: list[Episode]) -> dict[tuple, list[Episode]]:
+    """``episodes`` by the graph that runs them, (category, task, method), in order of first appearance."""
+    groups: dict[tuple, list[Episode]] = {}
+    for episode in episodes:
+        groups.setdefault((episode.category, episode.task, episode.method), []).append(episode)
+    return groups
+
+
 def share_episodes(episodes: list[Episode], workers: int) -> list[list[Episode]]:
     """``episodes`` over at most ``workers`` processes, each running a graph per (category, task,
     method) of its share. Whole groups while there are as many groups as workers; with fewer, the
     largest group is cut in halves (in order) until there are ``workers`` pieces, each then starting a
     graph of its own: seconds of start-up against the minutes of each episode, and one group
     (one category and method under ``--sampler-seeds``) no longer runs on one core of two."""
-    groups: dict[tuple, list[Episode]] = {}
-    for episode in episodes:
-        groups.setdefault((episode.category, episode.task, episode.method), []).append(episode)
-    pieces = list(groups.values())
+    pieces = list(by_graph(episodes).values())
     while pieces and len(pieces) < workers:
         largest = max(range(len(pieces)), key=lambda i: len(pieces[i]))
         if len(pieces[largest]) < 2:
